@@ -1,0 +1,360 @@
+"""Layer 1 perception: cameras, SE(3), depth -> points -> fused orthographic heightmap, masks, V(h).
+
+Conventions (DESIGN.md): meters and radians; world frame z up with the table top at z = 0; camera frame
+OpenCV (x right, y down, z along the optical axis) holding z-depth; ``T_a_b`` maps points in frame b to
+frame a; heightmap ``height[i, j]`` has row i along +y and column j along +x with cell centres
+``x = x_min + (j + 0.5) * pixel_size`` and ``y = y_min + (i + 0.5) * pixel_size``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = [
+    "Intrinsics", "d435", "depth_to_points", "valid_depth",
+    "compose", "invert", "pose_from_xyzrpy", "xyzrpy_from_pose", "rot_x", "rot_y", "rot_z",
+    "planar_pose", "yaw_pose_2d", "yaw_of", "transform_points",
+    "HeightmapSpec", "Heightmap", "fuse_heightmap", "empty_heightmap", "merge_heightmaps",
+    "object_mask", "object_area", "crop_to_object", "cell_centers",
+    "DEFAULT_OBJECT_THRESHOLD", "DEFAULT_MAX_DEPTH",
+]
+
+DEFAULT_MAX_DEPTH = 10.0  # m, RealSense D435 ideal range upper end; beyond it a reading is "no reading"
+DEFAULT_OBJECT_THRESHOLD = 0.005  # m above the table that counts as object in V(h)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Cameras
+# ----------------------------------------------------------------------------------------------------------
+class Intrinsics(NamedTuple):
+    """Pinhole intrinsics in pixels. A pixel (u, v) has its centre at integer coordinates; (cx, cy) is the
+    principal point, so the ray through pixel u has x/z = (u - cx) / fx. ``width``/``height`` in pixels."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+    @property
+    def K(self) -> np.ndarray:
+        """3x3 camera matrix, float64."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+
+def d435(width: int = 320, height: int = 180, hfov_deg: float = 87.0, vfov_deg: float = 58.0) -> Intrinsics:
+    """Intrinsics of the RealSense D435 depth field of view (87 x 58 deg) at ``width`` x ``height`` pixels.
+
+    The field of view spans the outer pixel edges: ``tan(hfov / 2) = (width / 2) / fx``; the principal
+    point is the image centre ``((width - 1) / 2, (height - 1) / 2)``.
+    """
+    for name, val in (("width", width), ("height", height)):
+        if not isinstance(val, (int, np.integer)) or val <= 0:
+            raise ValueError(f"{name}={val!r}: expected a positive integer number of pixels")
+    for name, val in (("hfov_deg", hfov_deg), ("vfov_deg", vfov_deg)):
+        if not (0.0 < float(val) < 180.0):
+            raise ValueError(f"{name}={val!r}: expected a field of view in (0, 180) degrees")
+    fx = (width / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
+    fy = (height / 2.0) / math.tan(math.radians(vfov_deg) / 2.0)
+    return Intrinsics(fx=fx, fy=fy, cx=(width - 1) / 2.0, cy=(height - 1) / 2.0, width=int(width), height=int(height))
+
+
+def valid_depth(depth: jax.Array, max_depth: float = DEFAULT_MAX_DEPTH) -> jax.Array:
+    """bool[...]: True where ``depth`` (z-depth, m) is a real reading: finite, > 0 and <= ``max_depth``."""
+    depth = jnp.asarray(depth)
+    return jnp.isfinite(depth) & (depth > 0.0) & (depth <= max_depth)
+
+
+def depth_to_points(depth: jax.Array, intrinsics: Intrinsics, max_depth: float = DEFAULT_MAX_DEPTH):
+    """Back-project a z-depth image into camera-frame points.
+
+    Args:
+      depth: float[H, W] z-depth in meters (OpenCV camera frame). 0, NaN, inf and values beyond
+        ``max_depth`` are "no reading".
+      intrinsics: the camera's ``Intrinsics``; ``H, W`` must equal ``(intrinsics.height, intrinsics.width)``.
+    Returns:
+      ``(points, valid)``: float32[H, W, 3] camera-frame points in meters and bool[H, W]. Invalid readings
+      are never turned into points: their entries are 0 and ``valid`` is False there.
+    """
+    depth = jnp.asarray(depth, jnp.float32)
+    if depth.ndim != 2 or depth.shape != (intrinsics.height, intrinsics.width):
+        raise ValueError(f"depth.shape={tuple(depth.shape)}: expected (height, width) = "
+                         f"({intrinsics.height}, {intrinsics.width}) from the intrinsics")
+    valid = valid_depth(depth, max_depth)
+    z = jnp.where(valid, depth, 0.0)
+    u = jnp.arange(intrinsics.width, dtype=jnp.float32)[None, :]
+    v = jnp.arange(intrinsics.height, dtype=jnp.float32)[:, None]
+    x = (u - intrinsics.cx) / intrinsics.fx * z
+    y = (v - intrinsics.cy) / intrinsics.fy * z
+    return jnp.stack([x, y, z], axis=-1), valid
+
+
+# ----------------------------------------------------------------------------------------------------------
+# SE(3)
+# ----------------------------------------------------------------------------------------------------------
+def rot_x(a):
+    """3x3 rotation about +x by ``a`` radians (counter-clockwise looking down the axis)."""
+    c, s = jnp.cos(a), jnp.sin(a)
+    o, z = jnp.ones_like(c), jnp.zeros_like(c)
+    return jnp.stack([jnp.stack([o, z, z], -1), jnp.stack([z, c, -s], -1), jnp.stack([z, s, c], -1)], -2)
+
+
+def rot_y(a):
+    """3x3 rotation about +y by ``a`` radians."""
+    c, s = jnp.cos(a), jnp.sin(a)
+    o, z = jnp.ones_like(c), jnp.zeros_like(c)
+    return jnp.stack([jnp.stack([c, z, s], -1), jnp.stack([z, o, z], -1), jnp.stack([-s, z, c], -1)], -2)
+
+
+def rot_z(a):
+    """3x3 rotation about +z by ``a`` radians."""
+    c, s = jnp.cos(a), jnp.sin(a)
+    o, z = jnp.ones_like(c), jnp.zeros_like(c)
+    return jnp.stack([jnp.stack([c, -s, z], -1), jnp.stack([s, c, z], -1), jnp.stack([z, z, o], -1)], -2)
+
+
+def _homogeneous(R, t):
+    R = jnp.asarray(R)
+    t = jnp.asarray(t, R.dtype)
+    top = jnp.concatenate([R, t[..., :, None]], axis=-1)
+    bottom = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0], R.dtype), top.shape[:-2] + (1, 4))
+    return jnp.concatenate([top, bottom], axis=-2)
+
+
+def pose_from_xyzrpy(x, y, z, roll, pitch, yaw):
+    """4x4 pose from a position (m) and roll/pitch/yaw (rad): ``R = Rz(yaw) @ Ry(pitch) @ Rx(roll)``.
+    Scalars or equally shaped arrays; returns float[..., 4, 4]."""
+    x, y, z, roll, pitch, yaw = jnp.broadcast_arrays(*(jnp.asarray(v, jnp.float32) for v in (x, y, z, roll, pitch, yaw)))
+    R = rot_z(yaw) @ rot_y(pitch) @ rot_x(roll)
+    return _homogeneous(R, jnp.stack([x, y, z], -1))
+
+
+def xyzrpy_from_pose(T):
+    """Inverse of ``pose_from_xyzrpy``: float[..., 6] = (x, y, z, roll, pitch, yaw), angles in (-pi, pi]."""
+    T = jnp.asarray(T)
+    R = T[..., :3, :3]
+    yaw = jnp.arctan2(R[..., 1, 0], R[..., 0, 0])
+    pitch = jnp.arctan2(-R[..., 2, 0], jnp.hypot(R[..., 2, 1], R[..., 2, 2]))
+    roll = jnp.arctan2(R[..., 2, 1], R[..., 2, 2])
+    return jnp.concatenate([T[..., :3, 3], jnp.stack([roll, pitch, yaw], -1)], -1)
+
+
+def compose(*poses):
+    """Product of 4x4 poses, left to right: ``compose(T_a_b, T_b_c) = T_a_c``. float[..., 4, 4]."""
+    if not poses:
+        raise ValueError("compose() needs at least one pose")
+    out = jnp.asarray(poses[0])
+    for p in poses[1:]:
+        out = out @ jnp.asarray(p)
+    return out
+
+
+def invert(T):
+    """Inverse of a rigid 4x4 pose (R^T, -R^T t), exact for orthonormal R. float[..., 4, 4]."""
+    T = jnp.asarray(T)
+    Rt = jnp.swapaxes(T[..., :3, :3], -1, -2)
+    t = -(Rt @ T[..., :3, 3:4])[..., 0]
+    return _homogeneous(Rt, t)
+
+
+def transform_points(T, points):
+    """Apply 4x4 pose(s) ``T`` [..., 4, 4] to points [..., 3] (broadcasting over leading axes)."""
+    T = jnp.asarray(T)
+    points = jnp.asarray(points)
+    return jnp.einsum("...ij,...j->...i", T[..., :3, :3], points) + T[..., :3, 3]
+
+
+def planar_pose(x, y, yaw, z=0.0):
+    """4x4 pose of a yaw-only motion: rotation ``yaw`` (rad, CCW about +z) and translation (x, y, z) m."""
+    return pose_from_xyzrpy(x, y, z, 0.0, 0.0, yaw)
+
+
+def yaw_pose_2d(x, y, yaw):
+    """3x3 homogeneous 2-D pose (x, y in m, yaw in rad, CCW). float[..., 3, 3]."""
+    x, y, yaw = jnp.broadcast_arrays(*(jnp.asarray(v, jnp.float32) for v in (x, y, yaw)))
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    o, z = jnp.ones_like(c), jnp.zeros_like(c)
+    return jnp.stack([jnp.stack([c, -s, x], -1), jnp.stack([s, c, y], -1), jnp.stack([z, z, o], -1)], -2)
+
+
+def yaw_of(T):
+    """Yaw (rad) of a 4x4 or 3x3 2-D pose: atan2(R[1, 0], R[0, 0])."""
+    T = jnp.asarray(T)
+    return jnp.arctan2(T[..., 1, 0], T[..., 0, 0])
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Heightmaps
+# ----------------------------------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class HeightmapSpec:
+    """Orthographic top-down grid over the workspace (meters).
+
+    The map has ``rows = round((y_max - y_min) / pixel_size)`` and ``cols = round((x_max - x_min) /
+    pixel_size)``. Points below ``z_min`` (under the table) or above ``z_max`` are dropped.
+    Hashable, so it can be a static argument of jitted functions.
+    """
+
+    x_min: float
+    x_max: float
+    y_min: float
+    y_max: float
+    pixel_size: float
+    z_max: float = 0.5
+    z_min: float = -0.01
+
+    def __post_init__(self):
+        for name in ("x_min", "x_max", "y_min", "y_max", "pixel_size", "z_max", "z_min"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float, np.floating, np.integer)) or not math.isfinite(float(v)):
+                raise ValueError(f"HeightmapSpec.{name}={v!r}: expected a finite number (meters)")
+        if self.pixel_size <= 0:
+            raise ValueError(f"HeightmapSpec.pixel_size={self.pixel_size!r}: expected > 0 m")
+        if self.x_max <= self.x_min or self.y_max <= self.y_min:
+            raise ValueError(f"HeightmapSpec bounds x=[{self.x_min}, {self.x_max}], y=[{self.y_min}, {self.y_max}]:"
+                             " expected x_max > x_min and y_max > y_min")
+        if self.z_max <= 0 or self.z_min > 0:
+            raise ValueError(f"HeightmapSpec z range [{self.z_min}, {self.z_max}]: expected z_min <= 0 < z_max")
+        if self.rows < 1 or self.cols < 1:
+            raise ValueError(f"HeightmapSpec gives a {self.rows}x{self.cols} map: pixel_size too large")
+
+    @property
+    def rows(self) -> int:
+        return int(round((self.y_max - self.y_min) / self.pixel_size))
+
+    @property
+    def cols(self) -> int:
+        return int(round((self.x_max - self.x_min) / self.pixel_size))
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(rows, cols) of the map."""
+        return (self.rows, self.cols)
+
+    @classmethod
+    def square(cls, size: float = 0.5, pixel_size: float = 0.002, z_max: float = 0.5) -> "HeightmapSpec":
+        """A workspace ``size`` x ``size`` m centred on the origin."""
+        h = size / 2.0
+        return cls(x_min=-h, x_max=h, y_min=-h, y_max=h, pixel_size=pixel_size, z_max=z_max)
+
+
+class Heightmap(NamedTuple):
+    """Fused orthographic map: ``height`` float32[rows, cols] (m above the table, 0 where unseen or bare
+    table) and ``seen`` bool[rows, cols] (any valid depth point fell in the cell)."""
+
+    height: jax.Array
+    seen: jax.Array
+
+
+def cell_centers(spec: HeightmapSpec):
+    """(x[cols], y[rows]) world coordinates (m) of the cell centres, float32."""
+    x = spec.x_min + (jnp.arange(spec.cols, dtype=jnp.float32) + 0.5) * spec.pixel_size
+    y = spec.y_min + (jnp.arange(spec.rows, dtype=jnp.float32) + 0.5) * spec.pixel_size
+    return x, y
+
+
+def empty_heightmap(spec: HeightmapSpec) -> Heightmap:
+    """An all-unseen map of ``spec.shape``."""
+    return Heightmap(jnp.zeros(spec.shape, jnp.float32), jnp.zeros(spec.shape, bool))
+
+
+def merge_heightmaps(a: Heightmap, b: Heightmap) -> Heightmap:
+    """Fuse two maps of one spec: max height, union of ``seen`` (the scatter-max of their points)."""
+    return Heightmap(jnp.maximum(a.height, b.height), a.seen | b.seen)
+
+
+def _check_depth_batch(depths, intrinsics, T_world_cam):
+    if depths.ndim != 3 or depths.shape[1:] != (intrinsics.height, intrinsics.width):
+        raise ValueError(f"depths.shape={tuple(depths.shape)}: expected (N, {intrinsics.height}, {intrinsics.width})")
+    if T_world_cam.shape != (depths.shape[0], 4, 4):
+        raise ValueError(f"T_world_cam.shape={tuple(T_world_cam.shape)}: expected ({depths.shape[0]}, 4, 4)")
+
+
+@partial(jax.jit, static_argnames=("intrinsics", "spec", "max_depth"))
+def _fuse(depths, T_world_cam, gripper_box, prior_height, prior_seen, *, intrinsics, spec, max_depth):
+    pts, valid = jax.vmap(lambda d: depth_to_points(d, intrinsics, max_depth))(depths)  # [N,H,W,3]
+    lo, hi = gripper_box[0], gripper_box[1]
+    in_gripper = jnp.all((pts >= lo) & (pts <= hi), axis=-1)
+    world = jnp.einsum("nij,nhwj->nhwi", T_world_cam[:, :3, :3], pts) + T_world_cam[:, None, None, :3, 3]
+    x, y, z = world[..., 0], world[..., 1], world[..., 2]
+    col = jnp.floor((x - spec.x_min) / spec.pixel_size).astype(jnp.int32)
+    row = jnp.floor((y - spec.y_min) / spec.pixel_size).astype(jnp.int32)
+    keep = (valid & ~in_gripper & (col >= 0) & (col < spec.cols) & (row >= 0) & (row < spec.rows)
+            & (z >= spec.z_min) & (z <= spec.z_max))
+    n_cells = spec.rows * spec.cols
+    flat = jnp.where(keep, row * spec.cols + col, n_cells).reshape(-1)  # n_cells = dropped sentinel
+    zc = jnp.clip(z, 0.0, None).reshape(-1)
+    height = prior_height.reshape(-1).at[flat].max(zc, mode="drop").reshape(spec.shape)
+    seen = prior_seen.reshape(-1).at[flat].set(True, mode="drop").reshape(spec.shape)
+    return Heightmap(height, seen)
+
+
+def fuse_heightmap(depths, intrinsics: Intrinsics, T_world_cam, spec: HeightmapSpec, *,
+                   gripper_box=None, max_depth: float = DEFAULT_MAX_DEPTH, prior: Heightmap | None = None) -> Heightmap:
+    """Fuse N depth frames into one orthographic heightmap (max height per cell, scatter-max).
+
+    Args:
+      depths: float[N, H, W] z-depth (m) in each camera frame; invalid readings are ignored.
+      intrinsics: the camera (``H, W`` from it).
+      T_world_cam: float[N, 4, 4] camera-to-world poses.
+      spec: the grid; points outside its x/y bounds, below ``z_min`` or above ``z_max`` are dropped.
+      gripper_box: optional float[2, 3] (min corner, max corner) of an axis-aligned box in the CAMERA frame
+        (m); points inside it belong to the gripper and are dropped.
+      prior: optional map of the same spec to fuse into (incremental live fusion).
+    Returns:
+      ``Heightmap(height float32[rows, cols] m >= 0, seen bool[rows, cols])``. Jit-compiled; works under
+      ``jax.vmap`` over a batch of scenes.
+    """
+    depths = jnp.asarray(depths, jnp.float32)
+    T_world_cam = jnp.asarray(T_world_cam, jnp.float32)
+    _check_depth_batch(depths, intrinsics, T_world_cam)
+    if gripper_box is None:
+        gripper_box = jnp.array([[1.0, 1.0, 1.0], [-1.0, -1.0, -1.0]], jnp.float32)  # empty box
+    gripper_box = jnp.asarray(gripper_box, jnp.float32)
+    if gripper_box.shape != (2, 3):
+        raise ValueError(f"gripper_box.shape={tuple(gripper_box.shape)}: expected (2, 3) = (min corner, max corner)")
+    if prior is None:
+        prior = empty_heightmap(spec)
+    if tuple(prior.height.shape) != spec.shape:
+        raise ValueError(f"prior.height.shape={tuple(prior.height.shape)}: expected {spec.shape} from spec")
+    return _fuse(depths, T_world_cam, gripper_box, jnp.asarray(prior.height, jnp.float32),
+                 jnp.asarray(prior.seen, bool), intrinsics=intrinsics, spec=spec, max_depth=float(max_depth))
+
+
+def object_mask(height, threshold: float = DEFAULT_OBJECT_THRESHOLD):
+    """bool[rows, cols]: cells higher than ``threshold`` m above the table (background subtraction)."""
+    return jnp.asarray(height) > threshold
+
+
+def object_area(height, threshold: float = DEFAULT_OBJECT_THRESHOLD):
+    """The thesis' V(h): the number of object cells (int32 scalar; batched over leading axes)."""
+    return jnp.sum(object_mask(height, threshold), axis=(-2, -1), dtype=jnp.int32)
+
+
+def crop_to_object(height, margin: int = 2, threshold: float = DEFAULT_OBJECT_THRESHOLD):
+    """Crop a map to the bounding box of its object mask, grown by ``margin`` cells (clipped to the map).
+
+    Eager (the crop's shape depends on the data), for notebooks and reports; jitted code uses fixed-size
+    windows. Returns ``(crop float[h, w], (row0, col0))`` with ``crop = height[row0:row0+h, col0:col0+w]``.
+    Raises ValueError when the map holds no object cell.
+    """
+    h = np.asarray(height)
+    if h.ndim != 2:
+        raise ValueError(f"height.shape={h.shape}: expected a 2-D map")
+    if not np.all(np.isfinite(h)):
+        raise ValueError("height holds NaN or inf: expected finite heights in meters")
+    if margin < 0:
+        raise ValueError(f"margin={margin!r}: expected >= 0 cells")
+    rows, cols = np.nonzero(h > threshold)
+    if rows.size == 0:
+        raise ValueError(f"height has no object cell above threshold={threshold} m: nothing to crop")
+    r0, r1 = max(rows.min() - margin, 0), min(rows.max() + margin + 1, h.shape[0])
+    c0, c1 = max(cols.min() - margin, 0), min(cols.max() + margin + 1, h.shape[1])
+    return h[r0:r1, c0:c1], (int(r0), int(c0))
