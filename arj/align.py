@@ -15,9 +15,12 @@ vmapped FFT cross-correlation. The search has three stages:
    translation on a small image pyramid up to full resolution, with cubic resampling of the live crop and robust
    (Huber) weights against holes and dropped cells. Its resolution is continuous (far below 0.1 deg and
    0.1 cell); its fixed iteration count keeps it jittable.
-3. **Confidence** from the score curve: ``(S1 - S2) / max(S1 - median(S), 0.05 S1)`` clipped to [0, 1], with S1
-   the best score and S2 the best score at least ``separation_deg`` away. It is near 0 when two well-separated
-   angles match alike (a rotationally symmetric disk, a mug whose handle is hidden, a 180-deg-symmetric box).
+3. **Confidence.** The runner-up (the best coarse angle at least ``separation_deg`` from the best) is refined
+   too, and the better refined pose wins. ``confidence = (S1 - S2) / max(G, CONFIDENCE_FLOOR, 2 (1 - S1))`` clipped to
+   [0, 1], with S1, S2 the refined scores of winner and runner-up and G the same gap of the demo matched with
+   itself (stored in the bank). It is near 0 when two well-separated angles match alike (a rotationally
+   symmetric disk, a mug whose handle is hidden) and near 1 when the live match is as decisive as the demo's
+   own shape allows (a drawer cabinet whose handles are its only asymmetry).
 
 Conventions (DESIGN.md): crops are heightmap windows, column = +x, row = +y, heights in meters. Angles are
 counter-clockwise positive in the (x = column, y = row) plane, which is the world yaw about +z. Only names ending
@@ -152,7 +155,7 @@ class Alignment(NamedTuple):
 
 
 @partial(jax.tree_util.register_dataclass,
-         data_fields=["coarse_fft", "coarse_norm", "angles_deg", "templates", "jacobians", "demo_full"],
+         data_fields=["coarse_fft", "coarse_norm", "angles_deg", "templates", "jacobians", "demo_full", "self_gap"],
          meta_fields=["crop_shape", "full_circle", "threshold", "separation_deg", "iterations", "blur_px"])
 @dataclasses.dataclass(frozen=True)
 class DemoBank:
@@ -165,6 +168,8 @@ class DemoBank:
       templates: tuple of [n / g, n / g] blurred demo images, coarse pyramid level first (g = 4, 2, 1).
       jacobians: tuple of [(n / g)^2, 3] inverse-compositional Jacobians (d/dyaw, d/dx, d/dy) per level.
       demo_full: [n, n] the zero-padded demo crop.
+      self_gap: scalar, the demo matched against itself: refined best score minus refined runner-up score
+        (how decisive the demo's own shape is; the scale of ``confidence``).
     Static (hashable, part of the tree structure): ``crop_shape`` (H, W) of the crops it accepts,
     ``full_circle``, ``threshold`` (m), ``separation_deg``, ``iterations`` per pyramid level.
     """
@@ -175,6 +180,7 @@ class DemoBank:
     templates: tuple
     jacobians: tuple
     demo_full: jax.Array
+    self_gap: jax.Array
     crop_shape: tuple
     full_circle: bool
     threshold: float
@@ -458,10 +464,11 @@ def make_demo_bank(demo, *, n_angles: int = 360, max_angle_deg: float = 180.0, s
     angles_deg, full = _bank_angles(int(n_angles), float(max_angle_deg))
     cf, cn, templates, jacobians = _build_bank_arrays(demo_p, jnp.asarray(np.deg2rad(angles_deg), jnp.float32),
                                                       f=f, levels=levels, blurs=blur_px)
-    return DemoBank(coarse_fft=cf, coarse_norm=cn, angles_deg=jnp.asarray(angles_deg, jnp.float32),
-                    templates=templates, jacobians=jacobians, demo_full=demo_p, crop_shape=(int(H), int(W)),
-                    full_circle=bool(full), threshold=float(threshold), separation_deg=float(separation_deg),
-                    iterations=iterations, blur_px=blur_px)
+    bank = DemoBank(coarse_fft=cf, coarse_norm=cn, angles_deg=jnp.asarray(angles_deg, jnp.float32),
+                    templates=templates, jacobians=jacobians, demo_full=demo_p, self_gap=jnp.float32(1.0),
+                    crop_shape=(int(H), int(W)), full_circle=bool(full), threshold=float(threshold),
+                    separation_deg=float(separation_deg), iterations=iterations, blur_px=blur_px)
+    return dataclasses.replace(bank, self_gap=_self_gap(bank, demo_p))
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -479,7 +486,9 @@ def _wrap_deg(a):
 
 
 def _coarse(bank: DemoBank, live_p):
-    """All-angle stage: (scores [A], best index, theta0 rad, (tx, ty) full-res cells)."""
+    """All-angle stage. Returns (scores [A], candidates [2, 3]): the score curve and the starting poses
+    (theta rad, tx, ty full-res cells) of the best angle and of the runner-up, the best angle at least
+    ``separation_deg`` away from it (the one a symmetric object confuses with the best)."""
     A, m = bank.coarse_fft.shape[0], bank.coarse_fft.shape[1]
     n = live_p.shape[0]
     f = n // m
@@ -491,33 +500,44 @@ def _coarse(bank: DemoBank, live_p):
     peak = jnp.take_along_axis(Cf, idx[:, None], axis=1)[:, 0]
     lnorm = jnp.sqrt(jnp.sum(lc * lc))
     scores = peak / (lnorm * bank.coarse_norm + _EPS)
-    k = jnp.argmax(scores)
-    if bank.full_circle:
-        km, kp = (k - 1) % A, (k + 1) % A
-        off = _parabola_offset(scores[km], scores[k], scores[kp])
-    else:
-        km, kp = jnp.maximum(k - 1, 0), jnp.minimum(k + 1, A - 1)
-        off = jnp.where((k > 0) & (k < A - 1), _parabola_offset(scores[km], scores[k], scores[kp]), 0.0)
+    k1 = jnp.argmax(scores)
+    dist = jnp.abs(_wrap_deg(bank.angles_deg - bank.angles_deg[k1]))
+    far = dist >= bank.separation_deg
+    k2 = jnp.where(jnp.any(far), jnp.argmax(jnp.where(far, scores, -jnp.inf)), k1)
     step = (bank.angles_deg[1] - bank.angles_deg[0])
-    theta0 = jnp.deg2rad(bank.angles_deg[k] + off * step)
-    # sub-cell correlation peak of the best angle (circular)
-    Ck = C[k]
-    iy, ix = idx[k] // m, idx[k] % m
-    oy = _parabola_offset(Ck[(iy - 1) % m, ix], Ck[iy, ix], Ck[(iy + 1) % m, ix])
-    ox = _parabola_offset(Ck[iy, (ix - 1) % m], Ck[iy, ix], Ck[iy, (ix + 1) % m])
-    sx = ((ix + m // 2) % m - m // 2) + ox
-    sy = ((iy + m // 2) % m - m // 2) + oy
-    return scores, k, theta0, sx * f, sy * f
+
+    def start(k):
+        if bank.full_circle:
+            km, kp = (k - 1) % A, (k + 1) % A
+            off = _parabola_offset(scores[km], scores[k], scores[kp])
+        else:
+            km, kp = jnp.maximum(k - 1, 0), jnp.minimum(k + 1, A - 1)
+            off = jnp.where((k > 0) & (k < A - 1), _parabola_offset(scores[km], scores[k], scores[kp]), 0.0)
+        theta0 = jnp.deg2rad(bank.angles_deg[k] + off * step)
+        # sub-cell correlation peak of angle k (circular)
+        Ck = C[k]
+        iy, ix = idx[k] // m, idx[k] % m
+        oy = _parabola_offset(Ck[(iy - 1) % m, ix], Ck[iy, ix], Ck[(iy + 1) % m, ix])
+        ox = _parabola_offset(Ck[iy, (ix - 1) % m], Ck[iy, ix], Ck[iy, (ix + 1) % m])
+        sx = ((ix + m // 2) % m - m // 2) + ox
+        sy = ((iy + m // 2) % m - m // 2) + oy
+        return jnp.stack([theta0, sx * f, sy * f])
+
+    return scores, jnp.stack([start(k1), start(k2)])
 
 
-def _confidence(scores, angles_deg, k, separation_deg):
-    s1 = scores[k]
-    dist = jnp.abs(_wrap_deg(angles_deg - angles_deg[k]))
-    s2 = jnp.max(jnp.where(dist >= separation_deg, scores, -jnp.inf))
-    s2 = jnp.where(jnp.isfinite(s2), s2, jnp.min(scores))
-    med = jnp.median(scores)
-    den = jnp.maximum(jnp.maximum(s1 - med, 0.05 * s1), _EPS)
-    return jnp.clip((s1 - s2) / den, 0.0, 1.0)
+CONFIDENCE_FLOOR = 0.005  # score gap below which a shape counts as symmetric whatever its demo says
+
+
+def _confidence(bank: DemoBank, s_best, s_other):
+    """``(S1 - S2) / max(G, CONFIDENCE_FLOOR, 2 (1 - S1))`` clipped to [0, 1]: S1 the refined score of the
+    chosen pose, S2 that of the refined runner-up (best angle >= ``separation_deg`` away), G the same gap of the
+    demo matched against itself (``bank.self_gap``). So 1 means "as decisive as the demo's own shape allows"
+    (a drawer cabinet, nearly 180-deg symmetric but for its handles, scores like a mug), while a gap that is
+    small against the floor or against the live crop's own mismatch 1 - S1 (noise, holes) gives ~0: a disk,
+    a mug whose handle is hidden."""
+    den = jnp.maximum(jnp.maximum(bank.self_gap, CONFIDENCE_FLOOR), 2.0 * (1.0 - s_best))
+    return jnp.clip((s_best - s_other) / den, 0.0, 1.0)
 
 
 def _gauss_newton_level(T, J, I, theta, tx, ty, iters):
@@ -552,20 +572,39 @@ def _gauss_newton_level(T, J, I, theta, tx, ty, iters):
     return jax.lax.fori_loop(0, iters, body, (theta, tx, ty, _warp(I, theta, tx, ty)))
 
 
-def _estimate_padded(bank: DemoBank, live_p):
-    """Core on a padded square live crop [n, n] (finite). Returns (theta rad, tx, ty full cells about the
-    padded centre, score, confidence, scores)."""
+def _refine(bank: DemoBank, live_p, start):
+    """Coarse-to-fine Gauss-Newton from ``start`` = (theta, tx, ty); returns (theta, tx, ty, score) with the
+    normalised correlation at the refined pose on the full-resolution (lightly blurred) crops."""
     n = live_p.shape[0]
-    scores, k, theta, tx, ty = _coarse(bank, live_p)
-    conf = _confidence(scores, bank.angles_deg, k, bank.separation_deg)
+    theta, tx, ty = start[0], start[1], start[2]
     for T, J, iters, b in zip(bank.templates, bank.jacobians, bank.iterations, bank.blur_px):
         g = n // T.shape[0]
         I = _blur(_downsample(live_p, g), b)
         theta, tx_g, ty_g, Iw = _gauss_newton_level(T, J, I, theta, tx / g, ty / g, iters)
         tx, ty = tx_g * g, ty_g * g
-    # score: normalised correlation at the refined pose, on the full-resolution (lightly blurred) crops
     score = jnp.sum(Iw * T) / (jnp.sqrt(jnp.sum(Iw * Iw) * jnp.sum(T * T)) + _EPS)
-    return theta, tx, ty, score, conf, scores
+    return jnp.stack([theta, tx, ty, score])
+
+
+def _estimate_padded(bank: DemoBank, live_p):
+    """Core on a padded square live crop [n, n] (finite). Returns (theta rad, tx, ty full cells about the
+    padded centre, score, runner-up score, scores).
+
+    Both the best coarse angle and the runner-up (best at >= ``separation_deg`` from it) are refined at full
+    resolution; the better refined pose wins, and ``_confidence`` compares the two refined scores, so fine
+    detail the coarse grid averages away (a drawer's handles, a mug's handle) decides near-symmetric cases."""
+    scores, starts = _coarse(bank, live_p)
+    refined = jax.vmap(lambda s0: _refine(bank, live_p, s0))(starts)           # [2, 4]
+    best = jnp.where(refined[1, 3] > refined[0, 3], 1, 0)
+    theta, tx, ty, score = refined[best, 0], refined[best, 1], refined[best, 2], refined[best, 3]
+    return theta, tx, ty, score, refined[1 - best, 3], scores
+
+
+@jax.jit
+def _self_gap(bank, demo_p):
+    """Refined best minus refined runner-up score of the demo matched against itself (>= 0)."""
+    _, _, _, s_best, s_other, _ = _estimate_padded(bank, demo_p)
+    return jnp.maximum(s_best - s_other, 0.0)
 
 
 def _sanitize(x, threshold):
@@ -599,7 +638,8 @@ def _estimate_yaw_jit(bank, live):
     live, valid = _sanitize(live, bank.threshold)
     n = bank.demo_full.shape[0]
     live_p, (ox, oy) = _pad_square(live, n)
-    theta, tx, ty, score, conf, scores = _estimate_padded(bank, live_p)
+    theta, tx, ty, score, s_other, scores = _estimate_padded(bank, live_p)
+    conf = _confidence(bank, score, s_other)
     # shift about the ORIGINAL crop centre: t = t' + (I - R) d, d = c' - o - c
     H, W = bank.crop_shape
     dx_, dy_ = (n - 1) / 2.0 - ox - (W - 1) / 2.0, (n - 1) / 2.0 - oy - (H - 1) / 2.0
@@ -719,7 +759,8 @@ def _align_core(abank: AlignBank, h_live) -> Alignment:
     h, valid = _sanitize(h_live, bank.threshold)
     r0, c0 = _window_start(h, window, bank.threshold)
     crop = _window(h, r0, c0, window)
-    theta, tx, ty, score, conf, scores = _estimate_padded(bank, crop)
+    theta, tx, ty, score, s_other, scores = _estimate_padded(bank, crop)
+    conf = _confidence(bank, score, s_other)
     c_live = _window_center(spec, r0, c0, window)
     c_demo = abank.demo_center
     cs, sn = jnp.cos(theta), jnp.sin(theta)

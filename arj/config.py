@@ -78,7 +78,7 @@ def _coerce(value, tp, key: str):
         if args:
             if len(args) != len(value):
                 raise ConfigError(f"{key}: expected {len(args)} items, got {len(value)}")
-            return tuple(_coerce(v, a, f"{key}[{i}]") for i, (v, a) in enumerate(zip(args, value)))
+            return tuple(_coerce(v, a, f"{key}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
         return tuple(value)
     if dataclasses.is_dataclass(tp):
         if isinstance(value, tp):

@@ -19,7 +19,7 @@ import numpy as np
 __all__ = [
     "Intrinsics", "d435", "depth_to_points", "valid_depth",
     "compose", "invert", "pose_from_xyzrpy", "xyzrpy_from_pose", "rot_x", "rot_y", "rot_z",
-    "planar_pose", "yaw_pose_2d", "yaw_of", "transform_points",
+    "planar_pose", "yaw_pose_2d", "yaw_of", "transform_points", "skew", "se3_exp", "se3_log",
     "HeightmapSpec", "Heightmap", "fuse_heightmap", "empty_heightmap", "merge_heightmaps",
     "object_mask", "object_area", "crop_to_object", "cell_centers",
     "DEFAULT_OBJECT_THRESHOLD", "DEFAULT_MAX_DEPTH",
@@ -188,6 +188,56 @@ def yaw_of(T):
     """Yaw (rad) of a 4x4 or 3x3 2-D pose: atan2(R[1, 0], R[0, 0])."""
     T = jnp.asarray(T)
     return jnp.arctan2(T[..., 1, 0], T[..., 0, 0])
+
+
+def skew(w):
+    """float[..., 3, 3] cross-product matrix ``[w]x`` of vectors ``w`` float[..., 3]."""
+    w = jnp.asarray(w)
+    o = jnp.zeros_like(w[..., 0])
+    return jnp.stack([jnp.stack([o, -w[..., 2], w[..., 1]], -1), jnp.stack([w[..., 2], o, -w[..., 0]], -1),
+                      jnp.stack([-w[..., 1], w[..., 0], o], -1)], -2)
+
+
+def se3_exp(twist):
+    """float32[..., 4, 4] ``expm`` of a body-frame twist ``twist`` float[..., 6] = (v (m), w (rad)), already
+    multiplied by the time: ``T @ se3_exp(dt * xi)`` integrates ``dp/dt = R v, dR/dt = R [w]x`` exactly for
+    a constant twist ``xi`` (m/s, rad/s)."""
+    twist = jnp.asarray(twist, jnp.float32)
+    v, w = twist[..., :3], twist[..., 3:]
+    th2 = jnp.sum(w * w, -1)[..., None, None]
+    th = jnp.sqrt(jnp.maximum(th2, 1e-24))
+    small = th2 < 1e-2  # Taylor series below 0.1 rad: float32 1 - cos(th) cancels there
+    t4 = th2 * th2
+    A = jnp.where(small, 1.0 - th2 / 6.0 + t4 / 120.0, jnp.sin(th) / th)
+    B = jnp.where(small, 0.5 - th2 / 24.0 + t4 / 720.0, (1.0 - jnp.cos(th)) / jnp.maximum(th2, 1e-24))
+    C = jnp.where(small, 1.0 / 6.0 - th2 / 120.0 + t4 / 5040.0, (th - jnp.sin(th)) / (th * jnp.maximum(th2, 1e-24)))
+    K = skew(w)
+    K2 = K @ K
+    eye = jnp.eye(3, dtype=jnp.float32)
+    R = eye + A * K + B * K2
+    V = eye + B * K + C * K2
+    return _homogeneous(R, (V @ v[..., None])[..., 0])
+
+
+def se3_log(T):
+    """float[..., 6] body twist (v (m), w (rad)) with ``se3_exp(se3_log(T)) == T`` for a rigid 4x4 ``T``
+    whose rotation angle is below pi. The inverse of ``se3_exp``."""
+    T = jnp.asarray(T, jnp.float32)
+    R, t = T[..., :3, :3], T[..., :3, 3]
+    vee = jnp.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    sin = 0.5 * jnp.linalg.norm(vee, axis=-1, keepdims=True)
+    cos = 0.5 * (jnp.trace(R, axis1=-2, axis2=-1)[..., None] - 1.0)
+    th = jnp.arctan2(sin, cos)  # accurate at small angles, unlike arccos in float32
+    small = sin < 1e-6
+    w = jnp.where(small, 0.5 * vee, th / (2.0 * jnp.where(small, 1.0, sin)) * vee)
+    th2 = jnp.sum(w * w, -1)[..., None, None]
+    K = skew(w)
+    thv = jnp.sqrt(jnp.maximum(th2, 1e-24))
+    # V^-1 = I - K/2 + (1/th^2) (1 - (th sin th) / (2 (1 - cos th))) K^2
+    coef = jnp.where(th2 < 1e-2, 1.0 / 12.0 + th2 / 720.0 + th2 * th2 / 30240.0,
+                     (1.0 - thv * jnp.sin(thv) / jnp.maximum(2.0 * (1.0 - jnp.cos(thv)), 1e-24)) / jnp.maximum(th2, 1e-24))
+    Vinv = jnp.eye(3, dtype=jnp.float32) - 0.5 * K + coef * (K @ K)
+    return jnp.concatenate([(Vinv @ t[..., None])[..., 0], w], -1)
 
 
 # ----------------------------------------------------------------------------------------------------------

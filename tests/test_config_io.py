@@ -101,3 +101,14 @@ def test_jsonl_torn_last_line(tmp_path):
     with open(p, "a") as f:
         f.write('{"a": 3')  # a writer killed mid-line
     assert aio.read_jsonl(p) == [{"a": 1}, {"a": 2}]
+
+
+@dataclasses.dataclass(frozen=True)
+class Pair:
+    yaw_range_deg: tuple[float, float] = (-45.0, 45.0)
+
+
+def test_fixed_length_tuple():
+    assert C.load_config(Pair, None, ["yaw_range_deg=[-10, 20]"]).yaw_range_deg == (-10.0, 20.0)
+    with pytest.raises(C.ConfigError, match="2 items"):
+        C.load_config(Pair, None, ["yaw_range_deg=[1, 2, 3]"])
