@@ -30,6 +30,8 @@ class Progress:
         self.t0 = time.perf_counter()
         self._last = -1e9
         self.postfix = ""
+        self._drawn = None
+        self._closed = False
 
     def __enter__(self):
         return self
@@ -50,11 +52,12 @@ class Progress:
     def _line(self, now: float) -> str:
         el = now - self.t0
         rate = self.n / el if el > 0 else 0.0
-        if self.total:
-            frac = min(self.n / self.total, 1.0)
+        if self.total is not None:
+            frac = min(self.n / self.total, 1.0) if self.total > 0 else 1.0
             bar = "#" * int(frac * 24) + "-" * (24 - int(frac * 24))
-            eta = (self.total - self.n) / rate if rate > 0 else float("nan")
-            s = f"{self.desc} [{bar}] {self.n}/{self.total} {el:6.1f}s eta {eta:5.1f}s"
+            left = self.total - self.n
+            eta = f"{left / rate:5.1f}s" if rate > 0 else ("  0.0s" if left <= 0 else "    ?")
+            s = f"{self.desc} [{bar}] {self.n}/{self.total} {el:6.1f}s eta {eta}"
         else:
             s = f"{self.desc} {self.n} {el:6.1f}s ({rate:.2f}/s)"
         return s + (f" {self.postfix}" if self.postfix else "")
@@ -63,6 +66,7 @@ class Progress:
         if not self.enabled:
             return
         line = self._line(now)
+        self._drawn = (self.n, self.postfix)
         if self.tty:
             self.stream.write("\r" + line + "\x1b[K")
         else:
@@ -70,9 +74,12 @@ class Progress:
         self.stream.flush()
 
     def close(self) -> None:
-        if not self.enabled:
+        """Draw the final state (unless just drawn) and end the line."""
+        if not self.enabled or self._closed:
             return
-        self._draw(time.perf_counter())
+        self._closed = True
+        if getattr(self, "_drawn", None) != (self.n, self.postfix):
+            self._draw(time.perf_counter())
         if self.tty:
             self.stream.write("\n")
             self.stream.flush()

@@ -40,7 +40,8 @@ from arj.nn import hashrng
 __all__ = ["DataConfig", "ModelConfig", "TrainConfig", "DeepEnsembleConfig", "McDropoutConfig", "MimoConfig",
            "Uq1dConfig", "METHODS", "method_for", "net_for", "settings_for", "hyper_for", "build_train",
            "make_dataset", "make_datasets", "train_keys", "test_grid", "predict_batch", "evaluate",
-           "aggregate", "run", "main", "TRACED_KEYS", "train_group", "SWEEP_ADAPTER"]
+           "aggregate", "run", "main", "TRACED_KEYS", "train_group", "make_group_trainer", "predictor",
+           "SWEEP_ADAPTER"]
 
 METHODS = ("deep_ensemble", "mc_dropout", "mimo")
 LABELS = {"deep_ensemble": "DE", "mc_dropout": "MC-dropout", "mimo": "MIMO"}
@@ -218,7 +219,8 @@ def make_datasets(config: Uq1dConfig, size: int, seeds: Sequence[int]) -> uq.Dat
 
 def train_keys(config: Uq1dConfig, size: int, seeds: Sequence[int]) -> jax.Array:
     """uint32 [S, 2] training keys, one per seed (and size)."""
-    return jnp.stack([hashrng.fold_in(hashrng.key(int(config.seed) * 1_000_003 + int(s)), int(size)) for s in seeds])
+    base = np.stack([np.asarray(hashrng.key(int(config.seed) * 1_000_003 + int(s))) for s in seeds])
+    return jax.vmap(hashrng.fold_in, in_axes=(0, None))(jnp.asarray(base, jnp.uint32), int(size))
 
 
 def test_grid(config: Uq1dConfig):
@@ -231,24 +233,32 @@ def test_grid(config: Uq1dConfig):
     return x[:, None].astype(np.float32), y, y + d.noise_std * rng.standard_normal(x.shape), ood
 
 
+def predictor(config: Uq1dConfig, name: str):
+    """The jitted, vmapped ``(params [S, ...], hypers [S], keys [S, 2], x [T, 1]) -> Prediction [S, T, 1]`` of
+    ``name`` under ``config`` (build it once and reuse it: each call of ``jax.jit`` on a new function traces
+    again)."""
+    method, net = method_for(config, name), net_for(config, name)
+
+    def one(p, h, k, x):
+        return uq.predict(method, net, p, x, key=hashrng.fold_in(k, 7), dropout_rate=h.dropout_rate)
+
+    return jax.jit(jax.vmap(one, in_axes=(0, 0, 0, None)))
+
+
 def predict_batch(config: Uq1dConfig, name: str, params, hypers: uq.Hyper, keys, x):
     """Predictions of a batch of S trained runs on ``x`` [T, 1]: ``Prediction`` with fields [S, T, 1].
     ``hypers`` batched [S] (their ``dropout_rate`` is used by MC-dropout), ``keys`` [S, 2] (MC passes)."""
-    method, net = method_for(config, name), net_for(config, name)
-
-    def one(p, h, k):
-        return uq.predict(method, net, p, x, key=hashrng.fold_in(k, 7), dropout_rate=h.dropout_rate)
-
-    return jax.jit(jax.vmap(one))(params, hypers, keys)
+    return predictor(config, name)(params, hypers, keys, x)
 
 
-def evaluate(config: Uq1dConfig, name: str, params, hypers: uq.Hyper, keys) -> list[dict]:
+def evaluate(config: Uq1dConfig, name: str, params, hypers: uq.Hyper, keys, predict_fn=None) -> list[dict]:
     """Score S trained runs (``params`` batched [S, ...], ``hypers`` [S], ``keys`` [S, 2]) on the test grid:
     one ``arj.uq.metrics.summary`` dict per run (against the noiseless x^3), with a ``noisy`` block (scalar
     metrics against one noisy draw of the test targets) and ``epistemic_fraction`` (mean epistemic / total
-    variance)."""
+    variance). ``predict_fn``: a ``predictor(config, name)`` to reuse (default: a new one)."""
     x, y, y_noisy, ood = test_grid(config)
-    pred = jax.device_get(predict_batch(config, name, params, hypers, keys, jnp.asarray(x)))
+    predict_fn = predict_fn if predict_fn is not None else predictor(config, name)
+    pred = _to_host(predict_fn(params, hypers, keys, jnp.asarray(x)))
     out = []
     for s in range(np.asarray(pred.mean).shape[0]):
         mean = np.asarray(pred.mean[s, :, 0], np.float64)
@@ -260,6 +270,17 @@ def evaluate(config: Uq1dConfig, name: str, params, hypers: uq.Hyper, keys) -> l
             res["epistemic_fraction"] = float(np.mean(np.asarray(pred.epistemic[s, :, 0]) / np.maximum(var, 1e-30)))
         out.append(res)
     return out
+
+
+def _to_host(tree):
+    """NumPy copies of a pytree of arrays; arrays sharded over several processes (multi-host) are gathered."""
+    def get(a):
+        if isinstance(a, jax.Array) and not a.is_fully_addressable:
+            from jax.experimental import multihost_utils
+            return np.asarray(multihost_utils.process_allgather(a, tiled=True))
+        return np.asarray(a)
+
+    return jax.tree_util.tree_map(get, tree)
 
 
 def _leaves(d, prefix=""):
@@ -347,8 +368,15 @@ def run(config: Uq1dConfig | None = None, out_dir=None, progress: bool = True) -
         out.mkdir(parents=True, exist_ok=True)
         cfglib.save_config(config, out / "config.toml")
         if config.figures:
-            _progress("drawing figures", progress)
-            results["figures"] = _figures(config, curves, out)
+            try:
+                import matplotlib  # noqa: F401  (optional: pip install 'arj[plot]')
+            except ImportError:
+                print("uq1d: warning: matplotlib is not installed, figures skipped (pip install 'arj[plot]')",
+                      file=sys.stderr)
+                results["figures"] = []
+            else:
+                _progress("drawing figures", progress)
+                results["figures"] = _figures(config, curves, out)
         atomic_write_json(out / "results.json", results)
     _progress(f"done in {time.perf_counter() - t_start:.1f} s\n", progress)
     return results
@@ -452,6 +480,58 @@ TRACED_KEYS = {"train.lr": "lr", "train.weight_decay": "weight_decay", "train.be
                "mimo.input_repetition": "input_repetition"}
 
 
+def _group_hypers(config: Uq1dConfig, name: str, traced: dict, r: int) -> uq.Hyper:
+    """``Hyper`` with leading axis [R]: the config's values, replaced by ``traced[key]`` (float [R]) where the
+    key is given (dropout rate only for MC-dropout, input repetition only for MIMO)."""
+    hyper = hyper_for(config, name)
+    fields = {f: jnp.broadcast_to(getattr(hyper, f), (r,)) for f in hyper._fields}
+    for key, f in TRACED_KEYS.items():
+        if key in traced and not (f == "dropout_rate" and name != "mc_dropout") \
+                and not (f == "input_repetition" and name != "mimo"):
+            vals = np.asarray(traced[key], np.float32).reshape(-1)
+            if vals.shape[0] != r:
+                raise ValueError(f"traced[{key!r}]: expected {r} values, got {vals.shape[0]}")
+            fields[f] = jnp.asarray(vals)
+    return uq.Hyper(**fields)
+
+
+def make_group_trainer(config: Uq1dConfig):
+    """``train_group(seeds, traced=None, put=None) -> list[dict]`` for runs sharing ``config``'s shapes (see
+    ``train_group``), with its jitted train / predict functions built once: calling it again (other seeds,
+    other traced values, another run count R) reuses them (one compilation per R)."""
+    jobs = [(size, name) for size in config.data.sizes for name in config.methods]
+    fns = {(size, name): (jax.jit(jax.vmap(build_train(config, name)[0])), predictor(config, name))
+           for size, name in jobs}
+
+    def trainer(seeds, traced: dict | None = None, put=None) -> list[dict]:
+        seeds = [int(s) for s in np.asarray(seeds).reshape(-1)]
+        traced = dict(traced or {})
+        unknown = sorted(set(traced) - set(TRACED_KEYS))
+        if unknown:
+            raise ValueError(f"traced: keys {unknown} cannot be traced; expected some of {sorted(TRACED_KEYS)}")
+        if not seeds:
+            raise ValueError("seeds: expected at least one seed, got none")
+        r = len(seeds)
+        put = put if put is not None else (lambda t: t)
+        out = [dict() for _ in range(r)]
+        for size in config.data.sizes:
+            data = make_datasets(config, size, seeds)
+            keys = train_keys(config, size, seeds)
+            for name in config.methods:
+                train_fn, predict_fn = fns[(size, name)]
+                hypers = _group_hypers(config, name, traced, r)
+                k, d, h = put((keys, data, hypers))
+                params, met = train_fn(k, d, h)
+                scores = evaluate(config, name, params, h, k, predict_fn)
+                losses = _to_host(met["loss"])
+                for i, sc in enumerate(scores):
+                    sc["final_train_loss"] = float(np.mean(losses[i, ..., -1]))
+                    out[i].setdefault(name, {})[str(size)] = sc
+        return out
+
+    return trainer
+
+
 def train_group(config: Uq1dConfig, seeds, traced: dict | None = None, put=None) -> list[dict]:
     """Train and score R runs that share ``config`` except for the seed and the traced keys.
 
@@ -459,57 +539,24 @@ def train_group(config: Uq1dConfig, seeds, traced: dict | None = None, put=None)
     the config's value); ``put``: optional ``tree -> tree`` placing arrays with a leading run axis (e.g.
     sharded over devices). For every size and method of ``config``: one ``jax.jit(jax.vmap(train))`` call over
     the R runs. Returns R dicts ``{method: {str(size): metrics summary (see evaluate) + "final_train_loss"}}``."""
-    seeds = [int(s) for s in np.asarray(seeds).reshape(-1)]
-    traced = dict(traced or {})
-    unknown = sorted(set(traced) - set(TRACED_KEYS))
-    if unknown:
-        raise ValueError(f"traced: keys {unknown} cannot be traced; expected some of {sorted(TRACED_KEYS)}")
-    r = len(seeds)
-    put = put if put is not None else (lambda t: t)
-    out = [dict() for _ in range(r)]
-    for size in config.data.sizes:
-        data = make_datasets(config, size, seeds)
-        keys = train_keys(config, size, seeds)
-        for name in config.methods:
-            train, hyper = build_train(config, name)
-            fields = {f: jnp.broadcast_to(getattr(hyper, f), (r,)) for f in hyper._fields}
-            for key, f in TRACED_KEYS.items():
-                if key in traced and not (f == "dropout_rate" and name != "mc_dropout") \
-                        and not (f == "input_repetition" and name != "mimo"):
-                    vals = np.asarray(traced[key], np.float32).reshape(-1)
-                    if vals.shape[0] != r:
-                        raise ValueError(f"traced[{key!r}]: expected {r} values, got {vals.shape[0]}")
-                    fields[f] = jnp.asarray(vals)
-            hypers = uq.Hyper(**fields)
-            k, d, h = put((keys, data, hypers))
-            params, met = jax.jit(jax.vmap(train))(k, d, h)
-            scores = evaluate(config, name, params, hypers, keys)
-            losses = np.asarray(met["loss"])
-            for i, sc in enumerate(scores):
-                sc["final_train_loss"] = float(np.mean(losses[i, ..., -1]))
-                out[i].setdefault(name, {})[str(size)] = sc
-    return out
+    return make_group_trainer(config)(seeds, traced, put)
 
 
 class _SweepAdapter:
-    """What ``arj.sweep`` needs from a study: ``traced_keys`` and ``train_group``."""
+    """What ``arj.sweep`` needs from a study: ``traced_keys`` (dotted config keys that may differ inside one
+    group) and ``make_group_trainer(config) -> trainer(seeds [R], traced {key: float [R]}, put) -> R dicts``."""
     traced_keys = tuple(TRACED_KEYS)
+
+    @staticmethod
+    def make_group_trainer(config):
+        return make_group_trainer(config)
 
     @staticmethod
     def train_group(config, seeds, traced, put=None):
         return train_group(config, seeds, traced, put)
 
 
-SWEEP_ADAPTER = _SweepAdapter()
-
-
-def _register_sweep_adapter():
-    try:
-        from arj import sweep
-    except ImportError:       # the sweep launcher is optional for this module
-        return
-    if hasattr(sweep, "register_adapter"):
-        sweep.register_adapter("uq1d", SWEEP_ADAPTER)
+SWEEP_ADAPTER = _SweepAdapter()   # found by arj.sweep as ``arj.experiments.uq1d.SWEEP_ADAPTER``
 
 
 # ----------------------------------------------------------------------------------------------- CLI
@@ -538,7 +585,6 @@ def main(argv=None) -> int:
     return 0
 
 
-_register_sweep_adapter()
 
 if __name__ == "__main__":
     sys.exit(main())
