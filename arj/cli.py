@@ -37,11 +37,12 @@ STUDIES: dict[str, tuple[str, str]] = {
     "oneshot": ("arj.experiments.oneshot", "OneshotConfig"),
     "exploration": ("arj.experiments.exploration", "ExplorationConfig"),
     "ringpeg": ("arj.experiments.ringpeg", "RingpegConfig"),
+    "demo": ("arj.experiments.demo", "DemoConfig"),
 }
 
 # What ``arj demo`` runs (on its defaults, config file configs/<study>.toml if present). The align-and-repeat
 # issue switches this to its pipeline's study name; nothing else needs to change.
-DEMO_STUDY = "uq1d"
+DEMO_STUDY = "demo"
 
 
 class UserError(ValueError):

@@ -31,12 +31,15 @@ def test_every_config_file_loads_into_its_studys_defaults():
     files = sorted((ROOT / "configs").glob("*.toml"))
     assert files, "no config files"
     for f in files:
-        assert f.stem in cli.STUDIES, f"{f.name}: no study {f.stem!r} in arj.cli.STUDIES"
-        _, cls = cli.study_module(f.stem)
-        cfg = load_config(cls, f)
-        assert cfg == cls(), f"{f.name} differs from the defaults of {cls.__name__}"
-        # the file spells out every field (it documents the defaults)
-        assert set(_flat(tomllib.loads(f.read_text()))) == set(_flat(to_dict(cls()))), f.name
+        study, _, variant = f.stem.partition("_")
+        study = f.stem if f.stem in cli.STUDIES else study
+        assert study in cli.STUDIES, f"{f.name}: no study {study!r} in arj.cli.STUDIES"
+        _, cls = cli.study_module(study)
+        cfg = load_config(cls, f)  # a variant (STUDY_NAME.toml, e.g. ringpeg_thesis.toml) must load too
+        if study == f.stem:
+            assert cfg == cls(), f"{f.name} differs from the defaults of {cls.__name__}"
+            # the file spells out every field (it documents the defaults)
+            assert set(_flat(tomllib.loads(f.read_text()))) == set(_flat(to_dict(cls()))), f.name
 
 
 @pytest.mark.parametrize("argv", [["--help"], ["run", "--help"], ["sweep", "--help"], ["bench", "--help"],

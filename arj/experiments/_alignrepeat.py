@@ -1,0 +1,115 @@
+"""Shared pieces of the align-and-repeat studies (reach, oneshot): scene + demo per object, per-scene records,
+the Figure 5.2 style plots, and the matplotlib guard (figures are skipped, with one warning, when matplotlib is
+not installed: it is an optional extra, ``pip install arj[plot]``)."""
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from arj import sim
+from arj.imitation.demo import save_demo
+from arj.imitation.live import LiveConfig, LiveResult, align_and_repeat, record_demo
+from arj.progress import Progress
+
+__all__ = ["pyplot_or_none", "run_object", "scene_records", "plot_alignment"]
+
+_warned = False
+
+
+def pyplot_or_none():
+    """``matplotlib.pyplot`` with the Agg backend, or None (one warning per process) when not installed."""
+    global _warned
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        if not _warned:
+            print("arj: matplotlib is not installed; figures are skipped (pip install 'arj[plot]')", file=sys.stderr)
+            _warned = True
+        return None
+    return plt
+
+
+def run_object(object_name: str, task: str, n_scenes: int, key, cfg: LiveConfig, gripper: sim.GripperConfig,
+               yaw_range_deg, out_dir: Path | None, bar: Progress | None = None) -> tuple[LiveResult, dict]:
+    """Build the scene, record the demo (saved as ``OUT/demo_<object>.npz``), draw the live poses and run
+    ``align_and_repeat`` on all of them in one batch. Returns ``(result, timing)``."""
+    t0 = time.perf_counter()
+    scene = sim.make_scene(object_name, gripper=gripper)
+    demo, check = record_demo(scene, task, cfg)
+    if out_dir is not None:
+        save_demo(Path(out_dir) / f"demo_{object_name}.npz", demo)
+    t1 = time.perf_counter()
+    poses = sim.sample_live_poses(key, n_scenes, object_name, yaw_range_deg=yaw_range_deg)
+    result = align_and_repeat(scene, demo, poses, task, cfg)
+    t2 = time.perf_counter()
+    if bar is not None:
+        bar.update(1, postfix=object_name)
+    timing = {"demo_s": t1 - t0, "live_s": t2 - t1, "align_ms_per_scene": result.align_ms_per_scene,
+              "demo_check": check._asdict(), "v_demo": int(demo.v_demo), "actions": int(demo.actions.shape[0])}
+    return result, {"timing": timing, "demo": demo}
+
+
+def scene_records(r: LiveResult) -> list[dict]:
+    """One JSON-ready dict per live scene."""
+    out = []
+    for k in range(r.poses.shape[0]):
+        x, y, yaw = (float(v) for v in r.poses[k])
+        out.append({"scene": k, "x": x, "y": y, "yaw_deg": float(np.degrees(yaw)), "refused": bool(r.refused[k]),
+                    "success": bool(r.success[k]), "pos_err_mm": float(r.pos_err_mm[k]),
+                    "yaw_err_deg": float(r.yaw_err_deg[k]), "align_pos_err_mm": float(r.align_pos_err_mm[k]),
+                    "align_yaw_err_deg": float(r.align_yaw_err_deg[k]), "frames_used": int(r.frames_used[k]),
+                    "v_live": int(r.v_live[k]), "confidence": float(r.confidence[k]), "score": float(r.score[k]),
+                    "dyaw_deg": float(r.dyaw_deg[k])})
+    return out
+
+
+def plot_alignment(path: Path, name: str, demo, r: LiveResult, k: int = 0) -> Path | None:
+    """Figure 5.2 for scene ``k``: score against angle, the demo map, the live map, and the demo object's
+    outline carried by the estimated ``T`` drawn on the live map."""
+    plt = pyplot_or_none()
+    if plt is None:
+        return None
+    spec = demo.spec
+    ext = (spec.x_min, spec.x_max, spec.y_min, spec.y_max)
+    fig, ax = plt.subplots(1, 3, figsize=(13, 4))
+    ax[0].plot(r.angles_deg, r.scores[k], lw=1)
+    ax[0].axvline(float(r.dyaw_deg[k]), color="r", ls="--", label=f"estimate {float(r.dyaw_deg[k]):.1f} deg")
+    true = float(np.degrees(r.poses[k, 2]))
+    ax[0].axvline(true, color="k", ls=":", label=f"true {true:.1f} deg")
+    ax[0].set_xlabel("yaw (deg)")
+    ax[0].set_ylabel("normalised correlation")
+    ax[0].set_title(f"{name}: score vs angle (conf {float(r.confidence[k]):.2f})")
+    ax[0].legend(fontsize=8)
+    ax[1].imshow(demo.h_demo, origin="lower", extent=ext, cmap="viridis")
+    ax[1].set_title("h_demo")
+    ax[2].imshow(r.h_live[k], origin="lower", extent=ext, cmap="viridis")
+    mask = demo.h_demo > demo.object_threshold
+    rows, cols = np.nonzero(mask)
+    px = spec.x_min + (cols + 0.5) * spec.pixel_size
+    py = spec.y_min + (rows + 0.5) * spec.pixel_size
+    T = r.T[k]
+    qx = T[0, 0] * px + T[0, 1] * py + T[0, 3]
+    qy = T[1, 0] * px + T[1, 1] * py + T[1, 3]
+    ax[2].scatter(qx[::7], qy[::7], s=1, c="r", alpha=0.5, label="demo object moved by T")
+    ax[2].set_title(f"h_live (scene {k}), dyaw {float(r.dyaw_deg[k]):.1f} deg")
+    ax[2].legend(fontsize=8, loc="upper right")
+    for a in ax[1:]:
+        a.set_xlabel("x (m)")
+        a.set_ylabel("y (m)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def split_keys(seed: int, names) -> dict:
+    """One PRNG key per name, from ``seed`` (the same names and seed give the same scenes in every study)."""
+    keys = jax.random.split(jax.random.PRNGKey(seed), len(names))
+    return dict(zip(names, keys))

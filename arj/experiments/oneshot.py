@@ -1,0 +1,129 @@
+"""Table 5.2: one-shot imitation of button, mug and drawer (thesis 5.2.4), the "Ours" row.
+
+Per task the demo scene has the object at the workspace centre (0.5 m workspace; 1.0 m for the drawer), the
+scripted expert performs the interaction once (recorded as end-effector velocities), and align-and-repeat runs
+in ``scenes`` live scenes. Success criteria, on the simulator state at the end of the replay
+(``arj.sim.tasks``):
+
+* button: the button's slide depressed more than 8 mm (of 15 mm travel) with the gripper closed;
+* mug: the mug's base more than 5 cm above the table;
+* drawer: the bottom drawer's slide opened more than 15 cm.
+
+A scene whose alignment is refused (low confidence, object at the map border) counts as ``refused``, neither
+success nor failure. ``results.json`` holds per task ``successes``, ``failures``, ``refused``, ``scenes``, the
+per-scene records and timings; ``table_5_2.txt`` the table; ``alignment_<task>.png`` Figures 5.2 / 5.6.
+
+Baselines (``config.baselines``, default C2F (2,500 samples) and C2F* (5,000); ``arj.baselines.c2f``) run on
+the same live poses, demo and success checks; their metrics (same keys) go to
+``results["tasks"][task]["baselines"][row]``, their weights to ``c2f_<task>.npz``.
+"""
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from arj import sim
+from arj.baselines.c2f import C2FSettings
+from arj.baselines.study import ONESHOT_ROWS, oneshot_rows
+from arj.config import field, save_config, to_dict
+from arj.experiments._alignrepeat import plot_alignment, run_object, scene_records, split_keys
+from arj.experiments.reach import CameraSettings, LiveSettings
+from arj.io import atomic_write_json, atomic_write_text
+from arj.progress import Progress
+
+__all__ = ["OneshotConfig", "run", "THESIS_OURS", "THESIS_BASELINES", "ROW_LABELS", "format_table"]
+
+THESIS_OURS = {"button": (20, 0), "mug": (19, 1), "drawer": (20, 0)}  # Table 5.2 "Ours": (S, F) of 20
+THESIS_BASELINES = {"c2f": {"button": (13, 7), "mug": (12, 8), "drawer": (11, 9)},
+                    "c2f_star": {"button": (16, 4), "mug": (13, 7), "drawer": (13, 7)}}
+ROW_LABELS = {"c2f": "C2F", "c2f_star": "C2F*"}
+
+
+@dataclasses.dataclass(frozen=True)
+class OneshotConfig:
+    """Table 5.2 study."""
+
+    tasks: tuple[str, ...] = field(("button", "mug", "drawer"), choices=sim.TASK_OBJECTS)
+    scenes: int = field(20, ge=1)
+    seed: int = field(0, ge=0)
+    yaw_range_deg: tuple[float, float] = (-45.0, 45.0)
+    live: LiveSettings = dataclasses.field(default_factory=LiveSettings)
+    camera: CameraSettings = dataclasses.field(default_factory=CameraSettings)
+    figures: bool = True
+    baselines: tuple[str, ...] = field(ONESHOT_ROWS, choices=ONESHOT_ROWS)
+    c2f: C2FSettings = dataclasses.field(default_factory=C2FSettings)
+
+
+def format_table(per_task: dict) -> str:
+    """Table 5.2 layout: S-F per task (refused in brackets), one line per method measured in this run
+    ("(arj)"; baselines from ``per_task[name]["baselines"]``) followed by the thesis' line for it."""
+    names = list(per_task)
+    head = "Task          " + "".join(f"{n:>14s}" for n in names)
+
+    def ours_line(label, ts):
+        cells = ["" if t is None else "{}-{} ({})".format(t["successes"], t["failures"], t["refused"]) for t in ts]
+        return f"{label:<14s}" + "".join(f"{c:>14s}" for c in cells)
+
+    def thesis_line(label, table):
+        return f"{label:<14s}" + "".join("{:>14s}".format("{}-{}".format(*table[n]) if n in table else "")
+                                         for n in names)
+
+    lines = [head, "              S-F (refused)"]
+    rows = []
+    for t in per_task.values():
+        rows += [r for r in t.get("baselines", {}) if r not in rows]
+    for r in [r for r in ROW_LABELS if r in rows]:
+        lines.append(ours_line(f"{ROW_LABELS[r]} (arj)", [t.get("baselines", {}).get(r) for t in per_task.values()]))
+        lines.append(thesis_line(f"{ROW_LABELS[r]} thesis", THESIS_BASELINES[r]))
+    lines.append(ours_line("Ours (arj)", list(per_task.values())))
+    lines.append(thesis_line("Ours thesis", THESIS_OURS))
+    return "\n".join(lines)
+
+
+def run(config: OneshotConfig, out_dir: str | Path | None = None, progress: bool = True) -> dict:
+    """Run the one-shot study; returns (and writes to ``out_dir``) the results dict."""
+    out = Path(out_dir) if out_dir is not None else None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        save_config(config, out / "config.toml")
+    keys = split_keys(config.seed, config.tasks)
+    live = config.live.to_live()
+    per_task = {}
+    with Progress(total=len(config.tasks), desc="oneshot", enabled=progress) as bar:
+        for name in config.tasks:
+            r, extra = run_object(name, name, config.scenes, keys[name], live, config.camera.gripper(),
+                                  config.yaw_range_deg, out, bar)
+            acted = ~r.refused
+            per_task[name] = {"successes": int(np.sum(r.success)), "failures": int(np.sum(acted & ~r.success)),
+                              "refused": int(r.refused.sum()), "scenes": int(r.poses.shape[0]),
+                              "align_pos_err_mm_mean": float(np.mean(r.align_pos_err_mm[acted])) if acted.any() else None,
+                              "align_yaw_err_deg_mean": float(np.mean(r.align_yaw_err_deg[acted])) if acted.any() else None,
+                              "frames_used_mean": float(np.mean(r.frames_used)),
+                              "align_ms_per_scene": r.align_ms_per_scene, **extra["timing"],
+                              "per_scene": scene_records(r)}
+            if out is not None and config.figures:
+                plot_alignment(out / f"alignment_{name}.png", name, extra["demo"], r, 0)
+            if config.baselines:
+                # the same live poses, demo and success checks as the "Ours" row above
+                scene = sim.make_scene(name, gripper=config.camera.gripper())
+                per_task[name]["baselines"] = oneshot_rows(scene, extra["demo"], r.poses, config.baselines,
+                                                           config.c2f, live, out, progress)
+    table = format_table(per_task)
+    results = {"study": "oneshot", "table": table, "tasks": per_task, "thesis_ours": THESIS_OURS,
+               "thesis_baselines": {r: THESIS_BASELINES[r] for r in config.baselines}, "config": to_dict(config)}
+    if out is not None:
+        atomic_write_text(out / "table_5_2.txt", table + "\n")
+        atomic_write_json(out / "results.json", results)
+    if progress:
+        print(table)
+    return results
+
+
+if __name__ == "__main__":  # python -m arj.experiments.oneshot [key=value ...]
+    import sys
+
+    from arj.cli import main
+
+    sys.exit(main(["run", "oneshot", *sys.argv[1:]]))

@@ -1,0 +1,21 @@
+"""Layer 3: the neural scene renderer and guided exploration (thesis 5.1.2 "Neural Scene Rendering", 5.2.3).
+
+* ``dataset``: ``make_dataset(h_demo, key, n)`` -- (partial input, seen mask, label) pairs from the demo map.
+* ``renderer``: the UNet f_theta (``train_renderer``, ``predict``, ``save_renderer`` / ``load_renderer``).
+* ``guidance``: ``guided_step``, the random and scripted walks, the batched loop ``explore`` and
+  ``guided_explore`` (the drop-in for ``arj.imitation.live.explore_scan``).
+"""
+from arj.explore.dataset import DatasetConfig, RenderData, make_dataset, make_pair, object_frame
+from arj.explore.renderer import (RENDERER_FORMAT, RENDERER_VERSION, Renderer, RendererConfig, TrainLog, coarse_spec,
+                                  coarsen, evaluate, fit_renderer, init_renderer, load_renderer, loss_fn, predict,
+                                  save_renderer, train_renderer)
+from arj.explore.guidance import (POLICIES, ExploreConfig, ExploreResult, GuidedState, camera_offset_xy, explore,
+                                  guided_direction, guided_explore, guided_step, random_step, renderer_factor,
+                                  scripted_path)
+
+__all__ = ["DatasetConfig", "RenderData", "make_dataset", "make_pair", "object_frame",
+           "RENDERER_FORMAT", "RENDERER_VERSION", "Renderer", "RendererConfig", "TrainLog", "coarse_spec", "coarsen",
+           "evaluate", "fit_renderer", "init_renderer", "load_renderer", "loss_fn", "predict", "save_renderer",
+           "train_renderer",
+           "POLICIES", "ExploreConfig", "ExploreResult", "GuidedState", "camera_offset_xy", "explore",
+           "guided_direction", "guided_explore", "guided_step", "random_step", "renderer_factor", "scripted_path"]

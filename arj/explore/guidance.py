@@ -1,0 +1,403 @@
+"""Layer 3: guided exploration of live scenes (thesis 5.1.2, 5.2.3) and its baselines, batched over scenes.
+
+Motion model: planar position control at a fixed scan height. The gripper faces down with yaw ``cfg.yaw``; each
+step moves its TCP by at most ``step_size`` (1 cm) in the table plane, clipped to the workspace, and is
+placed there KINEMATICALLY (``arj.sim.set_gripper_pose``: no physics -- at the scan height it touches
+nothing), then the wrist camera's depth frame is rendered (``arj.sim.scan.render_views``, gripper geoms not
+drawn) and fused into ``h_live`` (``arj.geometry.fuse_heightmap`` with the gripper box, over the demo's grid).
+
+Policies (``ExploreConfig.policy``):
+
+* ``"guided"`` (``guided_step``): the renderer imagines the full map from ``h_live`` coarsened to its grid;
+  what is already seen is subtracted, leaving the expected unseen object cells (predicted height above
+  ``pred_threshold`` and not seen); the direction from the camera's ground point to their centroid is
+  pushed into a ring buffer of the last ``buffer`` estimates and the step goes along the buffer's mean
+  (the thesis' cure for oscillation). A tiny weight ``fallback_weight`` on every unseen workspace cell
+  keeps it moving toward unexplored space when nothing unseen is predicted.
+* ``"random"``: a step of ``step_size`` in a uniformly random direction (``random_step``).
+* ``"scripted"``: the camera's ground point walks, ``step_size`` per step, from its start to the midpoint of
+  the workspace's -y edge, then diagonally through the midpoints of the +x, +y, -x edges and back
+  (``scripted_path``).
+
+``explore`` runs K scenes at once: ``jax.vmap`` over the scenes of the step function, the steps either one
+``lax.scan`` (``use_scan``) or a Python loop over the jitted, vmapped step (default; see ``_run``). Frame 0 is
+the view from the start pose; each step adds one frame. V(h_live) (``arj.geometry.object_area``) is recorded
+after every frame; with ``stop_at_target`` a scene stops (no more moves or fusion) once V(h_live) >=
+(1 - ``area_tolerance``) V(h_demo), and the step budget ends every scene.
+"""
+from __future__ import annotations
+
+import math
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from arj.geometry import Heightmap, HeightmapSpec, cell_centers, empty_heightmap, fuse_heightmap, object_area
+from arj.sim import gripper as _gr
+from arj.sim.scan import SCAN_MAX_DEPTH, default_scan_height, render_views
+from arj.explore.renderer import Renderer, _apply, coarse_spec, coarsen
+
+__all__ = ["POLICIES", "ExploreConfig", "ExploreResult", "GuidedState", "guided_direction", "guided_step",
+           "random_step", "scripted_path", "explore", "guided_explore", "renderer_factor", "camera_offset_xy"]
+
+POLICIES = ("guided", "random", "scripted")
+
+
+class ExploreConfig(NamedTuple):
+    """Exploration settings (hashable; a static jit argument).
+
+    policy: one of ``POLICIES``; steps: step budget (moves; frames = steps + 1); step_size: m per move;
+    height: TCP height (m) of the planar motion, None = ``arj.sim.scan.default_scan_height(scene)``;
+    start_xy: TCP start (m); yaw: gripper yaw (rad); buffer: guided direction buffer length (estimates
+    averaged); pred_threshold: predicted height (m) that counts as object; fallback_weight: weight of each
+    unseen workspace cell relative to a predicted unseen object cell; distance_power: weights divided by
+    distance ** distance_power (``guided_direction``); area_tolerance: stop at V(h_live) >=
+    (1 - area_tolerance) V(h_demo); stop_at_target: stop there (False: always use the whole budget, e.g. for
+    plotting full curves); use_scan: run the steps as one ``lax.scan`` (else a Python loop over one jitted,
+    vmapped step -- same numbers, ~8x faster with the renderer on XLA:CPU).
+    """
+
+    policy: str = "guided"
+    steps: int = 60
+    step_size: float = 0.01
+    height: float | None = None
+    start_xy: tuple = (0.0, 0.0)
+    yaw: float = 0.0
+    buffer: int = 8
+    pred_threshold: float = 0.02
+    fallback_weight: float = 1e-3
+    distance_power: float = 0.0
+    area_tolerance: float = 0.05
+    stop_at_target: bool = True
+    use_scan: bool = False
+
+    def check(self) -> "ExploreConfig":
+        """Validate; returns self. ValueError naming the field."""
+        if self.policy not in POLICIES:
+            raise ValueError(f"ExploreConfig.policy={self.policy!r}: expected one of {POLICIES}")
+        if int(self.steps) < 0:
+            raise ValueError(f"ExploreConfig.steps={self.steps!r}: expected >= 0 moves")
+        if not (math.isfinite(self.step_size) and self.step_size > 0):
+            raise ValueError(f"ExploreConfig.step_size={self.step_size!r}: expected a positive step in meters")
+        if self.height is not None and not (math.isfinite(self.height) and self.height > 0):
+            raise ValueError(f"ExploreConfig.height={self.height!r}: expected None or a positive height in meters")
+        if len(self.start_xy) != 2 or not all(math.isfinite(float(v)) for v in self.start_xy):
+            raise ValueError(f"ExploreConfig.start_xy={self.start_xy!r}: expected finite (x, y) in meters")
+        if int(self.buffer) < 1:
+            raise ValueError(f"ExploreConfig.buffer={self.buffer!r}: expected >= 1 estimates")
+        if not 0.0 <= float(self.area_tolerance) < 1.0:
+            raise ValueError(f"ExploreConfig.area_tolerance={self.area_tolerance!r}: expected a fraction in [0, 1)")
+        if float(self.fallback_weight) < 0:
+            raise ValueError(f"ExploreConfig.fallback_weight={self.fallback_weight!r}: expected >= 0")
+        return self
+
+
+class ExploreResult(NamedTuple):
+    """Outcome of ``explore`` for K scenes (JAX arrays, leading K; N = steps + 1 frames).
+
+    h_live: ``Heightmap`` [K, rows, cols] over the demo grid when exploration stopped; frames_used: int32[K]
+    frames fused (1 + moves made); v_trace: int32[K, N] V(h_live) after each frame (held after a stop);
+    xy_trace: float32[K, N, 2] TCP (x, y) at each frame (m); seen_trace: float32[K, N] fraction of the
+    workspace's cells seen; reached: bool[K] whether the stop target was reached; v_target: float32 the stop
+    target (1 - area_tolerance) V(h_demo).
+    """
+
+    h_live: Heightmap
+    frames_used: jax.Array
+    v_trace: jax.Array
+    xy_trace: jax.Array
+    seen_trace: jax.Array
+    reached: jax.Array
+    v_target: jax.Array
+
+
+class GuidedState(NamedTuple):
+    """Direction buffer of the guided policy: ``buf`` float32[B, 2] unit directions (ring buffer), ``n`` int32
+    estimates pushed so far."""
+
+    buf: jax.Array
+    n: jax.Array
+
+    @classmethod
+    def empty(cls, size: int) -> "GuidedState":
+        return cls(jnp.zeros((int(size), 2), jnp.float32), jnp.int32(0))
+
+
+def camera_offset_xy(scene, yaw: float = 0.0, height: float = 0.5) -> np.ndarray:
+    """float64[2]: world (x, y) of the wrist camera minus the TCP's, gripper facing down at ``yaw`` (rad)."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    T = np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, height], [0, 0, 0, 1.0]]) @ _gr.RX_PI
+    return (T @ scene.info.gripper.T_ee_cam_array())[:2, 3]
+
+
+def renderer_factor(spec: HeightmapSpec, shape) -> int:
+    """The integer factor f with ``coarse_spec(spec, f).shape == shape`` (the renderer grid of ``spec``).
+    ValueError when there is none."""
+    rows, cols = int(shape[0]), int(shape[1])
+    for f in range(1, max(spec.rows, spec.cols) + 1):
+        if -(-spec.rows // f) == rows and -(-spec.cols // f) == cols:
+            return f
+    raise ValueError(f"renderer grid {tuple(shape)} is no integer coarsening of the live grid {spec.shape}")
+
+
+def guided_direction(pred, seen, cam_xy, cspec: HeightmapSpec, inside, pred_threshold: float = 0.02,
+                     fallback_weight: float = 1e-3, distance_power: float = 0.0):
+    """Direction to the expected unseen object mass.
+
+    Args:
+      pred: float[R, C] the renderer's imagined full map (m) on grid ``cspec``; seen: bool[R, C] cells seen.
+      cam_xy: float[2] the camera's ground point (m); inside: bool[R, C] cells inside the workspace.
+    Returns ``(direction float32[2] unit vector or 0, mass float32)``: the unit vector from ``cam_xy`` to the
+    centroid of the unseen predicted object cells (``pred > pred_threshold`` and not seen), each unseen
+    workspace cell adding ``fallback_weight``, every weight divided by (distance / 0.1 m) ** ``distance_power``
+    (0 = the plain centroid; > 0 favours the nearer unseen parts); ``mass`` = the number of unseen predicted
+    object cells."""
+    x, y = cell_centers(cspec)
+    unseen = (~seen) & inside
+    obj = (pred > pred_threshold) & unseen
+    w = obj.astype(jnp.float32) + fallback_weight * unseen.astype(jnp.float32)
+    if distance_power:
+        dist = jnp.sqrt((x[None, :] - cam_xy[0]) ** 2 + (y[:, None] - cam_xy[1]) ** 2)
+        w = w / jnp.maximum(dist / 0.1, 0.05) ** distance_power
+    sw = jnp.maximum(w.sum(), 1e-12)
+    cx = (w * x[None, :]).sum() / sw
+    cy = (w * y[:, None]).sum() / sw
+    d = jnp.stack([cx, cy]) - cam_xy
+    nd = jnp.linalg.norm(d)
+    d = jnp.where((nd > 1e-6) & (w.sum() > 0), d / jnp.maximum(nd, 1e-12), 0.0)
+    return d.astype(jnp.float32), obj.sum().astype(jnp.float32)
+
+
+def guided_step(state: GuidedState, pred, seen, cam_xy, cspec: HeightmapSpec, inside, step_size: float = 0.01,
+                pred_threshold: float = 0.02, fallback_weight: float = 1e-3, distance_power: float = 0.0):
+    """One guided move: push ``guided_direction`` into the buffer and step ``step_size`` (m) along the mean of
+    the buffered directions (no move while that mean is ~0). Returns ``(delta_xy float32[2] m, new_state,
+    mass)``. Pure; vmappable. Arguments as ``guided_direction``."""
+    d, mass = guided_direction(pred, seen, cam_xy, cspec, inside, pred_threshold, fallback_weight, distance_power)
+    B = state.buf.shape[0]
+    buf = state.buf.at[state.n % B].set(d)
+    n = state.n + 1
+    filled = (jnp.arange(B) < jnp.minimum(n, B))[:, None]
+    mean = jnp.where(filled, buf, 0.0).sum(0) / jnp.minimum(n, B)
+    nm = jnp.linalg.norm(mean)
+    delta = jnp.where(nm > 1e-6, mean / jnp.maximum(nm, 1e-12) * step_size, 0.0)
+    return delta, GuidedState(buf, n), mass
+
+
+def random_step(key, step_size: float = 0.01):
+    """float32[2]: a move of ``step_size`` (m) in a direction uniform on the circle, from ``key``."""
+    a = jax.random.uniform(key, (), jnp.float32, -math.pi, math.pi)
+    return step_size * jnp.stack([jnp.cos(a), jnp.sin(a)])
+
+
+def scripted_path(start_xy, bounds, steps: int, step_size: float = 0.01) -> np.ndarray:
+    """float32[steps + 1, 2]: points ``step_size`` (m) apart along the polyline from ``start_xy`` to the
+    midpoints of the workspace edges -y, +x, +y, -x and back to -y (a diamond of diagonals), repeated as
+    needed; ``bounds`` = (x_min, x_max, y_min, y_max) m. Entry 0 is ``start_xy``."""
+    x0, x1, y0, y1 = (float(b) for b in bounds)
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    mids = [(cx, y0), (x1, cy), (cx, y1), (x0, cy)]
+    need = steps * step_size
+    pts = [tuple(float(v) for v in start_xy)]
+    length = 0.0
+    k = 0
+    while length < need + 1e-9:
+        nxt = mids[k % 4]
+        length += math.dist(pts[-1], nxt)
+        pts.append(nxt)
+        k += 1
+        if k > 4 and length == 0.0:
+            break
+    pts = np.asarray(pts, np.float64)
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    s = np.minimum(np.arange(steps + 1) * step_size, cum[-1])
+    out = np.stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])], -1)
+    return out.astype(np.float32)
+
+
+def _inside(spec: HeightmapSpec, bounds) -> np.ndarray:
+    """bool[rows, cols]: cells of ``spec`` whose centre lies inside ``bounds`` (x_min, x_max, y_min, y_max) m."""
+    x0, x1, y0, y1 = bounds
+    x = spec.x_min + (np.arange(spec.cols) + 0.5) * spec.pixel_size
+    y = spec.y_min + (np.arange(spec.rows) + 0.5) * spec.pixel_size
+    return (x[None, :] >= x0) & (x[None, :] <= x1) & (y[:, None] >= y0) & (y[:, None] <= y1)
+
+
+def _fns(scene, cfg, spec, cspec, r_static, threshold):
+    """Per-scene pure functions ``init(d, key, v_demo) -> carry`` and ``body(d, params, path, v_demo, carry, t)
+    -> (carry, (v, xy, seen))`` of the exploration loop."""
+    height = float(cfg.height)
+    intr = scene.info.intrinsics
+    box = jnp.asarray(scene.info.gripper.gripper_box_array())
+    x0, x1, y0, y1 = scene.info.bounds
+    off = jnp.asarray(camera_offset_xy(scene, cfg.yaw, height), jnp.float32)
+    # workspace cells of the live grid and of the renderer grid
+    in_fine = jnp.asarray(_inside(spec, scene.info.bounds))
+    in_coarse = jnp.asarray(_inside(cspec, scene.info.bounds))
+    n_ws = jnp.maximum(in_fine.sum(), 1)
+    lo, hi = jnp.array([x0, y0], jnp.float32), jnp.array([x1, y1], jnp.float32)
+
+    def look(d, xy, hm):
+        T = _gr.facing_down(xy[0], xy[1], height, cfg.yaw)
+        fr = render_views(scene, d, T[None])
+        return fuse_heightmap(fr.depth, intr, fr.T_world_cam, spec, gripper_box=box, max_depth=SCAN_MAX_DEPTH,
+                              prior=hm)
+
+    def seen_frac(hm):
+        return ((hm.seen & in_fine).sum() / n_ws).astype(jnp.float32)
+
+    def init(d, key, v_demo):
+        target = (1.0 - cfg.area_tolerance) * v_demo
+        xy0 = jnp.clip(jnp.asarray(cfg.start_xy, jnp.float32), lo, hi)
+        hm = look(d, xy0, empty_heightmap(spec))
+        v = object_area(hm.height, threshold)
+        done = jnp.bool_(cfg.stop_at_target) & (v >= target)
+        return (xy0, hm, GuidedState.empty(cfg.buffer), done, jnp.int32(1), v >= target, key, v)
+
+    def body(d, params, path, v_demo, c, t):
+        target = (1.0 - cfg.area_tolerance) * v_demo
+        xy, hm, gs, done, used, reached, key, _ = c
+        if cfg.policy == "guided":
+            zc = r_static[3]
+            ch = coarsen(hm.height, hm.seen, r_static[2])
+            pred = jnp.maximum(_apply(params, ch.height, ch.seen, zc, r_static[0]), 0.0) * zc
+            delta, gs2, _ = guided_step(gs, pred, ch.seen, xy + off, cspec, in_coarse, cfg.step_size,
+                                        cfg.pred_threshold, cfg.fallback_weight, cfg.distance_power)
+            nxt = xy + delta
+        elif cfg.policy == "random":
+            gs2 = gs
+            nxt = xy + random_step(jax.random.fold_in(key, t), cfg.step_size)
+        else:
+            gs2 = gs
+            nxt = path[t] - off
+        nxt = jnp.clip(nxt, lo, hi)
+        new = look(d, nxt, hm)
+        keep = lambda a, b: jnp.where(done, a, b)  # noqa: E731
+        hm = jax.tree_util.tree_map(keep, hm, new)
+        xy = keep(xy, nxt)
+        gs = jax.tree_util.tree_map(keep, gs, gs2)
+        used = used + (~done).astype(jnp.int32)
+        v = object_area(hm.height, threshold)
+        reached = reached | (v >= target)
+        done = done | (jnp.bool_(cfg.stop_at_target) & (v >= target))
+        return (xy, hm, gs, done, used, reached, key, v), (v, xy, seen_frac(hm))
+
+    return init, body, seen_frac
+
+
+_STATIC = ("spec", "cspec", "r_static", "threshold")
+
+
+@partial(jax.jit, static_argnums=(0, 4), static_argnames=_STATIC)
+def _init_batch(scene, data, keys, v_demo, cfg, *, spec, cspec, r_static, threshold):
+    init, _, seen_frac = _fns(scene, cfg, spec, cspec, r_static, threshold)
+    c = jax.vmap(lambda d, k: init(d, k, v_demo))(data, keys)
+    return c, jax.vmap(seen_frac)(c[1])
+
+
+@partial(jax.jit, static_argnums=(0, 6), static_argnames=_STATIC)
+def _step_batch(scene, data, params, path, v_demo, carry, cfg, t, *, spec, cspec, r_static, threshold):
+    _, body, _ = _fns(scene, cfg, spec, cspec, r_static, threshold)
+    return jax.vmap(lambda d, c: body(d, params, path, v_demo, c, t))(data, carry)
+
+
+@partial(jax.jit, static_argnums=(0, 6), static_argnames=_STATIC)
+def _scan_batch(scene, data, params, path, v_demo, carry, cfg, *, spec, cspec, r_static, threshold):
+    _, body, _ = _fns(scene, cfg, spec, cspec, r_static, threshold)
+
+    def one(d, c):
+        return jax.lax.scan(lambda cc, t: body(d, params, path, v_demo, cc, t), c, jnp.arange(1, cfg.steps + 1))
+
+    return jax.vmap(one)(data, carry)
+
+
+def _run(scene, data, params, path, keys, cfg, v_demo, **static):
+    """Frame 0 then ``cfg.steps`` moves: one ``lax.scan`` (``cfg.use_scan``) or a Python loop over one jitted,
+    vmapped step (the default: XLA:CPU runs the renderer's convolutions inside a while loop ~8x slower).
+    Both give the same numbers."""
+    # the first frame does not depend on the policy: one compiled program for all policies
+    icfg = cfg._replace(policy="scripted", steps=0, pred_threshold=0.0, fallback_weight=0.0, distance_power=0.0,
+                        use_scan=False)
+    istatic = dict(static, cspec=static["spec"], r_static=None)
+    carry, seen0 = _init_batch(scene, data, keys, v_demo, icfg, **istatic)
+    v0, xy0 = carry[7], carry[0]
+    if cfg.steps == 0:
+        vs = jnp.zeros((v0.shape[0], 0), jnp.int32)
+        xys = jnp.zeros((v0.shape[0], 0, 2), jnp.float32)
+        ss = jnp.zeros((v0.shape[0], 0), jnp.float32)
+    elif cfg.use_scan:
+        carry, (vs, xys, ss) = _scan_batch(scene, data, params, path, v_demo, carry, cfg, **static)
+    else:
+        outs = []
+        for t in range(1, cfg.steps + 1):
+            carry, o = _step_batch(scene, data, params, path, v_demo, carry, cfg, jnp.int32(t), **static)
+            outs.append(o)
+        vs, xys, ss = (jnp.stack([o[i] for o in outs], 1) for i in range(3))
+    xy, hm, gs, done, used, reached = carry[:6]
+    v_trace = jnp.concatenate([v0[:, None], vs], 1)
+    xy_trace = jnp.concatenate([xy0[:, None], xys], 1)
+    seen_trace = jnp.concatenate([seen0[:, None], ss], 1)
+    target = (1.0 - cfg.area_tolerance) * v_demo
+    return ExploreResult(hm, used, v_trace, xy_trace, seen_trace, reached, jnp.float32(target))
+
+
+def explore(scene, data, spec: HeightmapSpec, v_demo, cfg: ExploreConfig = ExploreConfig(),
+            renderer: Renderer | None = None, key=None, threshold: float | None = None) -> ExploreResult:
+    """Explore K live scenes at once with policy ``cfg.policy`` (see the module docstring).
+
+    Args:
+      scene: the ``arj.sim`` scene; data: batched ``mjx.Data`` [K] (``arj.sim.live_data``).
+      spec: the live heightmap grid (the demo's, e.g. ``demo.spec``); v_demo: V(h_demo) (cells of ``spec``).
+      cfg: ``ExploreConfig``; renderer: the trained ``Renderer`` (needed by "guided"; its grid must be an
+        integer coarsening of ``spec``, ``renderer_factor``); key: PRNG key of the random walk (one per scene
+        is split from it); threshold: object height threshold (m) of V, default the geometry default.
+    Returns ``ExploreResult``.
+    """
+    from arj.geometry import DEFAULT_OBJECT_THRESHOLD
+
+    cfg = cfg.check()
+    if cfg.height is None:
+        cfg = cfg._replace(height=default_scan_height(scene))
+    cfg = cfg._replace(height=float(cfg.height), start_xy=tuple(float(v) for v in cfg.start_xy),
+                       yaw=float(cfg.yaw), step_size=float(cfg.step_size), steps=int(cfg.steps),
+                       area_tolerance=float(cfg.area_tolerance), pred_threshold=float(cfg.pred_threshold),
+                       fallback_weight=float(cfg.fallback_weight), buffer=int(cfg.buffer),
+                       distance_power=float(cfg.distance_power),
+                       stop_at_target=bool(cfg.stop_at_target), use_scan=bool(cfg.use_scan))
+    K = int(data.qpos.shape[0]) if data.qpos.ndim == 2 else 0
+    if K < 1:
+        raise ValueError(f"data.qpos.shape={tuple(data.qpos.shape)}: expected batched live scenes (K, nq)")
+    if not float(v_demo) > 0:
+        raise ValueError(f"v_demo={v_demo!r}: expected a positive V(h_demo) in cells")
+    if cfg.policy == "guided":
+        if renderer is None:
+            raise ValueError("renderer=None: the guided policy needs a trained Renderer")
+        f = renderer_factor(spec, renderer.shape)
+        params = renderer.params
+        r_static = (renderer.cfg, tuple(renderer.shape), f, float(renderer.z_scale))
+        cspec = coarse_spec(spec, f)
+    else:
+        params = None
+        r_static = None
+        cspec = spec
+    off = camera_offset_xy(scene, cfg.yaw, cfg.height)
+    path = jnp.asarray(scripted_path(np.asarray(cfg.start_xy) + off, scene.info.bounds, cfg.steps, cfg.step_size))
+    key = jax.random.PRNGKey(0) if key is None else key
+    keys = jax.random.split(key, K)
+    thr = DEFAULT_OBJECT_THRESHOLD if threshold is None else float(threshold)
+    return _run(scene, data, params, path, keys, cfg, jnp.float32(v_demo), spec=spec, cspec=cspec,
+                r_static=r_static, threshold=thr)
+
+
+def guided_explore(scene, data, demo, renderer: Renderer, cfg: ExploreConfig = ExploreConfig()):
+    """Drop-in for ``arj.imitation.live.explore_scan``: guided exploration of K live scenes (batched ``data``)
+    until V(h_live) >= (1 - ``cfg.area_tolerance``) V(h_demo) or ``cfg.steps`` moves. ``demo``: the
+    ``arj.imitation.demo.Demo`` (its ``spec``, ``v_demo``, ``object_threshold``). Returns ``(Heightmap [K, rows,
+    cols], frames_used int32[K], v_trace int32[K, steps + 1])``; ``explore`` gives the full ``ExploreResult``."""
+    cfg = cfg._replace(policy="guided", stop_at_target=True)
+    r = explore(scene, data, demo.spec, demo.v_demo, cfg, renderer, threshold=demo.object_threshold)
+    return r.h_live, r.frames_used, r.v_trace

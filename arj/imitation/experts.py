@@ -1,0 +1,159 @@
+"""Layer 3: scripted experts standing in for kinesthetic teaching.
+
+An expert knows the object's TRUE pose in the demo scene and produces the interaction pi_inter of the thesis
+(Section 5.1.1): end-effector-frame velocities plus a gripper command at the control period. Only these
+velocities reach the live phase, never the pose.
+
+An expert is a list of ``Segment`` goals (TCP pose, gripper command, duration); ``segments_to_actions``
+turns it into actions by interpolating the pose along each segment (position on a straight line, rotation on
+the geodesic, a smooth-step time profile that starts and ends at rest) and differentiating consecutive poses
+into the body twist ``se3_log(T_k^-1 T_k+1) / dt``. The gripper's controller integrates exactly that twist
+(``arj.sim.gripper.step``), so replaying the actions from the start pose retraces the path.
+
+Interactions (frames and parameters from ``arj.sim.objects``; TCP is 2.5 cm above the finger tips):
+
+* ``reach``: from the start pose to the object's reference pose (frame ``reach``), then rest.
+* ``button``: close the gripper, go above the button, lower the closed finger tips onto the cap and push
+  ``press_depth`` (12 mm of the 15 mm travel) down, hold.
+* ``mug``: open, above the handle, down to the grasp frame, squeeze, lift ``lift`` (12 cm), hold.
+* ``drawer``: open, above the bottom drawer's handle, down to it, squeeze, pull ``pull`` (20 cm) along
+  the drawer's axis, hold.
+"""
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from arj.geometry import se3_exp, se3_log
+
+__all__ = ["Segment", "segments_to_actions", "expert_segments", "expert_actions", "EXPERT_TASKS", "ExpertConfig"]
+
+EXPERT_TASKS = ("reach", "button", "mug", "drawer")
+
+
+class Segment(NamedTuple):
+    """Move the TCP to ``T_goal`` float[4, 4] (world) with gripper command ``g`` in [0, 1] over ``duration_s``
+    seconds (``None``: from the distance at ``ExpertConfig``'s speeds)."""
+
+    T_goal: np.ndarray
+    g: float
+    duration_s: float | None = None
+
+
+class ExpertConfig(NamedTuple):
+    """Speeds (m/s, rad/s), the minimum segment time (s) and task distances (m)."""
+
+    v_max: float = 0.15
+    w_max: float = 0.8
+    min_duration_s: float = 0.5
+    squeeze_s: float = 0.5
+    hold_s: float = 0.5
+    travel_clearance: float = 0.10
+    press_depth: float = 0.012
+    lift: float = 0.12
+    pull: float = 0.20
+
+
+def _rot_angle(R):
+    return math.acos(max(-1.0, min(1.0, (np.trace(R) - 1.0) / 2.0)))
+
+
+def _duration(T_a, T_b, cfg: ExpertConfig) -> float:
+    dist = float(np.linalg.norm(T_b[:3, 3] - T_a[:3, 3]))
+    ang = _rot_angle(T_a[:3, :3].T @ T_b[:3, :3])
+    # smooth-step peaks at 1.5x the mean speed
+    return max(cfg.min_duration_s, 1.5 * dist / cfg.v_max, 1.5 * ang / cfg.w_max)
+
+
+def segments_to_actions(T_start, segments, control_dt: float, cfg: ExpertConfig = ExpertConfig()) -> np.ndarray:
+    """float32[T, 7] actions ``[v (m/s), w (rad/s), g]`` in the EE frame that drive the TCP from ``T_start``
+    float[4, 4] through ``segments``, one row per control period ``control_dt`` (s)."""
+    if not (control_dt > 0):
+        raise ValueError(f"control_dt={control_dt!r}: expected a positive period in seconds")
+    T = np.asarray(T_start, np.float64)
+    rows = []
+    for k, seg in enumerate(segments):
+        Tg = np.asarray(seg.T_goal, np.float64)
+        if Tg.shape != (4, 4) or not np.all(np.isfinite(Tg)):
+            raise ValueError(f"segments[{k}].T_goal: expected a finite 4x4 pose")
+        if not 0.0 <= seg.g <= 1.0:
+            raise ValueError(f"segments[{k}].g={seg.g!r}: expected a gripper command in [0, 1]")
+        dur = seg.duration_s if seg.duration_s is not None else _duration(T, Tg, cfg)
+        n = max(1, int(round(dur / control_dt)))
+        rel = np.asarray(se3_log(np.linalg.inv(T) @ Tg), np.float64)  # full relative twist (body frame)
+        # rotation on the geodesic, position on the straight line, both with the same smooth-step profile
+        s = np.arange(n + 1) / n
+        s = s * s * (3.0 - 2.0 * s)
+        poses = []
+        for sk in s:
+            P = np.asarray(se3_exp(np.concatenate([np.zeros(3), sk * rel[3:]])), np.float64)
+            P = T @ P
+            P[:3, 3] = (1.0 - sk) * T[:3, 3] + sk * Tg[:3, 3]
+            poses.append(P)
+        poses = np.stack(poses)
+        inc = np.linalg.inv(poses[:-1]) @ poses[1:]
+        xi = np.asarray(se3_log(inc), np.float64) / control_dt
+        rows.append(np.concatenate([xi, np.full((n, 1), seg.g)], axis=1))
+        T = poses[-1]
+    return np.concatenate(rows, 0).astype(np.float32) if rows else np.zeros((0, 7), np.float32)
+
+
+def _at(T_world_obj, obj, frame, dz=0.0):
+    T = np.asarray(T_world_obj, np.float64) @ obj.ee_pose(frame)
+    T = T.copy()
+    T[2, 3] += dz
+    return T
+
+
+def _above(T, z):
+    T = T.copy()
+    T[2, 3] = z
+    return T
+
+
+def expert_segments(task: str, object_info, tip_offset: float, T_world_obj, T_start,
+                    cfg: ExpertConfig = ExpertConfig()) -> list[Segment]:
+    """The scripted interaction of ``task`` for an object (``arj.sim.objects.ObjectInfo``) at the TRUE pose
+    ``T_world_obj`` float[4, 4], starting at TCP pose ``T_start``. ``tip_offset``: finger tips below the TCP
+    along the approach axis (m)."""
+    if task not in EXPERT_TASKS:
+        raise ValueError(f"task={task!r}: expected one of {EXPERT_TASKS}")
+    obj = object_info
+    hold = lambda T, g: Segment(T, g, cfg.hold_s)  # noqa: E731
+    if task == "reach":
+        T_ref = _at(T_world_obj, obj, "reach")
+        return [Segment(T_ref, 0.0), hold(T_ref, 0.0)]
+    travel_z = obj.height + cfg.travel_clearance + tip_offset
+    if task == "button":
+        if obj.name != "button":
+            raise ValueError(f"task 'button' needs the button object, got {obj.name!r}")
+        touch = _at(T_world_obj, obj, "press", dz=tip_offset + 0.002)
+        pushed = _at(T_world_obj, obj, "press", dz=tip_offset - cfg.press_depth)
+        return [Segment(T_start, 1.0, cfg.squeeze_s), Segment(_above(touch, travel_z), 1.0), Segment(touch, 1.0),
+                Segment(pushed, 1.0), hold(pushed, 1.0)]
+    if task == "mug":
+        if obj.name != "mug":
+            raise ValueError(f"task 'mug' needs the mug object, got {obj.name!r}")
+        grasp = _at(T_world_obj, obj, "grasp")
+        lifted = grasp.copy()
+        lifted[2, 3] += cfg.lift
+        return [Segment(_above(grasp, travel_z), 0.0), Segment(grasp, 0.0), Segment(grasp, 1.0, cfg.squeeze_s),
+                Segment(lifted, 1.0), hold(lifted, 1.0)]
+    if obj.name != "drawer":
+        raise ValueError(f"task 'drawer' needs the drawer object, got {obj.name!r}")
+    grasp = _at(T_world_obj, obj, "handle0")
+    axis_obj = np.array([obj.param("pull_axis_x"), obj.param("pull_axis_y"), 0.0])
+    axis = np.asarray(T_world_obj, np.float64)[:3, :3] @ axis_obj
+    pulled = grasp.copy()
+    pulled[:3, 3] += cfg.pull * axis
+    return [Segment(_above(grasp, travel_z), 0.0), Segment(grasp, 0.0), Segment(grasp, 1.0, cfg.squeeze_s),
+            Segment(pulled, 1.0), hold(pulled, 1.0)]
+
+
+def expert_actions(task: str, object_info, tip_offset: float, T_world_obj, T_start, control_dt: float,
+                   cfg: ExpertConfig = ExpertConfig()) -> np.ndarray:
+    """float32[T, 7] EE-frame actions of ``task`` (see ``expert_segments``) at period ``control_dt`` (s)."""
+    return segments_to_actions(T_start, expert_segments(task, object_info, tip_offset, T_world_obj, T_start, cfg),
+                               control_dt, cfg)

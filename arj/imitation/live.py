@@ -1,0 +1,292 @@
+"""Layer 3: align-and-repeat -- record a demonstration, then explore, align and replay in K live scenes at once.
+
+Demonstration (thesis 5.1.1, ``record_demo``): the scripted planar scan of the demo scene (object at the
+workspace centre, yaw 0) fuses into ``h_demo``; the scripted expert (``arj.imitation.experts``) turns the
+object's true pose into the interaction, recorded as end-effector-frame velocities from the start pose
+``X_demo_start`` (gripper facing down 0.5 m above the centre). The demo is replayed once in the demo scene as
+a check of the expert.
+
+Live phase (thesis 5.1.2, ``align_and_repeat``), batched over K scenes with ``jax.vmap``:
+
+1. **Explore.** The wrist camera follows the explorer's poses (the scripted scan unless a guided explorer
+   is given) and each frame is fused into ``h_live``; exploration stops (later frames are not fused) once
+   V(h_live) >= (1 - ``area_tolerance``) V(h_demo). The number of frames used is reported.
+2. **Align.** ``arj.align.align_batch`` on the demo bank gives ``T`` with ``p_live = T @ p_demo``.
+3. **Refuse or act.** A scene is *refused* (a reported, counted outcome; nothing is executed) when the
+   alignment is invalid, its ``confidence`` is below ``min_confidence``, or the live object touches the
+   border of the map (partly outside the workspace).
+4. **Move and replay.** The position controller servos the end effector to ``T @ X_demo_start``
+   (``move_steps`` control periods), then the recorded velocities are replayed open-loop, all in one
+   ``lax.scan`` of ``arj.sim.gripper.step`` (one physics compile per scene model).
+5. **Check.** The task's success on the simulator state, or for reaching the pose error against the true
+   reference pose.
+"""
+from __future__ import annotations
+
+import time
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from arj.align import AlignBank, align_batch, make_align_bank
+from arj.geometry import HeightmapSpec, Heightmap, empty_heightmap, fuse_heightmap, invert, object_area, object_mask, se3_log
+from arj.imitation.demo import Demo, make_demo
+from arj.imitation.experts import ExpertConfig, expert_actions
+from arj import sim
+from arj.sim.scan import SCAN_MAX_DEPTH, default_scan_poses, render_views, scan as scripted_scan
+
+__all__ = ["LiveConfig", "LiveResult", "record_demo", "live_spec", "explore_scan", "align_and_repeat",
+           "replay", "DemoCheck"]
+
+
+class LiveConfig(NamedTuple):
+    """Live-phase settings.
+
+    area_tolerance: stop exploring at V(h_live) >= (1 - area_tolerance) V(h_demo).
+    min_confidence: refuse below this alignment confidence.
+    border_cells: refuse when object cells lie within this many cells of the map border.
+    move_steps: control periods for the alignment move (pose servo); v_max (m/s), w_max (rad/s): its speeds.
+    map_margin: m added around the workspace on each side of the heightmap (so an object inside the
+      workspace never touches the map border).
+    pixel_size: heightmap cell (m).
+    """
+
+    area_tolerance: float = 0.05
+    min_confidence: float = 0.15
+    border_cells: int = 1
+    move_steps: int = 50
+    v_max: float = 0.2
+    w_max: float = 1.0
+    map_margin: float = 0.03
+    pixel_size: float = 0.002
+
+
+class DemoCheck(NamedTuple):
+    """The expert replayed in the demo scene: ``success`` (task) or reach ``pos_err_mm`` / ``yaw_err_deg``."""
+
+    success: bool
+    pos_err_mm: float
+    yaw_err_deg: float
+
+
+class LiveResult(NamedTuple):
+    """Per-scene outcomes of ``align_and_repeat`` (NumPy arrays with leading K unless said).
+
+    poses: [K, 3] true live object poses (x, y, yaw); refused: bool [K]; success: bool [K] (False when refused;
+    for reaching: whether the pose error is below 1 cm / 5 deg); pos_err_mm, yaw_err_deg: [K] reach error of
+    the final TCP pose against the true reference (all tasks; meaningful for reaching); align_pos_err_mm,
+    align_yaw_err_deg: [K] error of ``T @ X_demo_start`` against the true target; frames_used: int [K];
+    v_live: int [K] V(h_live) when exploration stopped; confidence, score, dyaw_deg: [K];
+    T: [K, 4, 4]; scores: [K, A] and angles_deg [A] the score curves; h_live: [K, rows, cols];
+    align_ms_per_scene: wall time of the batched alignment / K (ms, after compilation).
+    """
+
+    poses: np.ndarray
+    refused: np.ndarray
+    success: np.ndarray
+    pos_err_mm: np.ndarray
+    yaw_err_deg: np.ndarray
+    align_pos_err_mm: np.ndarray
+    align_yaw_err_deg: np.ndarray
+    frames_used: np.ndarray
+    v_live: np.ndarray
+    confidence: np.ndarray
+    score: np.ndarray
+    dyaw_deg: np.ndarray
+    T: np.ndarray
+    scores: np.ndarray
+    angles_deg: np.ndarray
+    h_live: np.ndarray
+    align_ms_per_scene: float
+
+
+def live_spec(scene, cfg: LiveConfig = LiveConfig()) -> HeightmapSpec:
+    """The heightmap grid of demo and live maps: the workspace plus ``cfg.map_margin`` on each side."""
+    x0, x1, y0, y1 = scene.info.bounds
+    m = cfg.map_margin
+    return HeightmapSpec(x_min=x0 - m, x_max=x1 + m, y_min=y0 - m, y_max=y1 + m, pixel_size=cfg.pixel_size,
+                         z_max=0.5)
+
+
+def _pose_error(T, T_ref):
+    """(mm, deg) between TCP poses: Euclidean position error and the finger-axis yaw difference."""
+    pos = jnp.linalg.norm(T[..., :3, 3] - T_ref[..., :3, 3], axis=-1) * 1000.0
+    d = jnp.arctan2(T[..., 1, 0], T[..., 0, 0]) - jnp.arctan2(T_ref[..., 1, 0], T_ref[..., 0, 0])
+    return pos, jnp.degrees(jnp.abs(jnp.arctan2(jnp.sin(d), jnp.cos(d))))
+
+
+# ----------------------------------------------------------------------------------------------------------
+# physics: servo to the aligned start pose, then replay (one scan, one compile of mjx.step)
+# ----------------------------------------------------------------------------------------------------------
+def _servo_action(scene, d, T_target, g, v_max, w_max):
+    dt = scene.info.gripper.config.control_dt
+    Tc = sim.fk(d.ctrl[np.asarray(scene.info.ids.arm_act)])
+    xi = se3_log(invert(Tc) @ T_target) / dt
+    v, w = xi[:3], xi[3:]
+    v = v * jnp.minimum(1.0, v_max / jnp.maximum(jnp.linalg.norm(v), 1e-12))
+    w = w * jnp.minimum(1.0, w_max / jnp.maximum(jnp.linalg.norm(w), 1e-12))
+    return jnp.concatenate([v, w, jnp.reshape(g, (1,))])
+
+
+@partial(jax.jit, static_argnums=(0, 4))
+def _replay_batch(scene, data, T_target, actions, move_steps, v_max, w_max):
+    g0 = actions[0, 6] if actions.shape[0] else jnp.float32(0.0)
+    n_act = actions.shape[0]
+
+    def one(d, T):
+        def body(d, k):
+            servo = _servo_action(scene, d, T, g0, v_max, w_max)
+            a = jnp.where(k < move_steps, servo, actions[jnp.clip(k - move_steps, 0, max(n_act - 1, 0))])
+            d = sim.step(scene, d, a)
+            return d, None
+
+        d, _ = jax.lax.scan(body, d, jnp.arange(move_steps + n_act))
+        return d
+
+    return jax.vmap(one)(data, T_target)
+
+
+def replay(scene, data, T_start, actions, cfg: LiveConfig = LiveConfig()):
+    """Servo the TCP of K scenes (batched ``data``) to ``T_start`` float[K, 4, 4] in ``cfg.move_steps``
+    control periods, then replay ``actions`` float[T, 7] open-loop. Returns the batched final ``mjx.Data``."""
+    actions = sim.check_action(actions)
+    if actions.ndim != 2:
+        raise ValueError(f"actions.shape={tuple(actions.shape)}: expected (T, 7)")
+    T_start = jnp.asarray(T_start, jnp.float32)
+    return _replay_batch(scene, data, T_start, actions, int(cfg.move_steps), jnp.float32(cfg.v_max),
+                         jnp.float32(cfg.w_max))
+
+
+def _task_of(scene, task: str):
+    return "reach" if task == "reach" else scene.info.object.name
+
+
+def record_demo(scene, task: str, cfg: LiveConfig = LiveConfig(), expert: ExpertConfig = ExpertConfig(),
+                scan_poses=None) -> tuple[Demo, DemoCheck]:
+    """Record the demonstration of ``task`` ("reach" or the scene's task object) in the demo scene.
+
+    Returns ``(demo, check)``: the ``Demo`` (scan, ``h_demo`` over ``live_spec``, ``X_demo_start``, the
+    expert's actions) and the expert replayed from ``X_demo_start`` in the demo scene with physics.
+    Raises ValueError when the expert fails in its own demo scene (a broken expert, not a result)."""
+    if task != "reach" and task != scene.info.object.name:
+        raise ValueError(f"task={task!r}: expected 'reach' or the scene's object {scene.info.object.name!r}")
+    spec = live_spec(scene, cfg)
+    d0 = scene.data0
+    frames = scripted_scan(scene, d0, T_world_ee=scan_poses)
+    X_start = np.asarray(sim.ee_pose(scene, d0), np.float64)
+    T_obj = np.asarray(sim.object_T(scene, d0), np.float64)
+    dt = scene.info.gripper.config.control_dt
+    actions = expert_actions(task, scene.info.object, scene.info.gripper.tip_offset, T_obj, X_start, dt, expert)
+    demo = make_demo(_task_of(scene, task), np.asarray(frames.depth), np.asarray(frames.T_world_cam),
+                     scene.info.intrinsics, spec, X_start, actions, dt,
+                     gripper_box=scene.info.gripper.gripper_box_array())
+    check = _check_outcome(scene, task, jax.tree_util.tree_map(lambda x: x[None], d0), X_start[None], actions, cfg)
+    out = DemoCheck(bool(check[0][0]), float(check[1][0]), float(check[2][0]))
+    if not out.success:
+        raise ValueError(f"the scripted {task!r} expert fails in its own demo scene "
+                         f"(pos err {out.pos_err_mm:.1f} mm, yaw err {out.yaw_err_deg:.1f} deg)")
+    return demo, out
+
+
+def _check_outcome(scene, task, data, T_start, actions, cfg):
+    """Replay from T_start in each scene; returns (success[K], pos_err_mm[K], yaw_err_deg[K]) as NumPy."""
+    final = replay(scene, data, T_start, actions, cfg)
+    T_ee = jax.vmap(lambda d: sim.ee_pose(scene, d))(final)
+    T_ref = jax.vmap(lambda d: sim.reach_reference(scene, d))(final)
+    pos, yaw = _pose_error(T_ee, T_ref)
+    if task == "reach":
+        ok = (pos < 10.0) & (yaw < 5.0)
+    else:
+        ok = jax.vmap(lambda d: sim.task_success(scene, d))(final)
+    return np.asarray(ok), np.asarray(pos), np.asarray(yaw)
+
+
+@partial(jax.jit, static_argnums=(0, 3, 6))
+def _explore_batch(scene, data, T_world_ee, spec, v_demo, area_tolerance, threshold):
+    frames = jax.vmap(lambda d: render_views(scene, d, T_world_ee))(data)
+    intr = scene.info.intrinsics
+    box = jnp.asarray(scene.info.gripper.gripper_box_array())
+    target = (1.0 - area_tolerance) * v_demo
+
+    def one(depths, T_cam):
+        def body(carry, x):
+            hm, done, used = carry
+            depth, T = x
+            new = fuse_heightmap(depth[None], intr, T[None], spec, gripper_box=box, max_depth=SCAN_MAX_DEPTH,
+                                 prior=hm)
+            hm = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), hm, new)
+            used = used + (~done).astype(jnp.int32)
+            v = object_area(hm.height, threshold)
+            done = done | (v >= target)
+            return (hm, done, used), v
+
+        (hm, done, used), v_trace = jax.lax.scan(body, (empty_heightmap(spec), jnp.bool_(False), jnp.int32(0)),
+                                                 (depths, T_cam))
+        return hm, used, v_trace
+
+    return jax.vmap(one)(frames.depth, frames.T_world_cam)
+
+
+def explore_scan(scene, data, demo: Demo, T_world_ee=None, cfg: LiveConfig = LiveConfig()):
+    """Scripted exploration of K live scenes (batched ``data``): fuse the scan's frames in order until V(h_live)
+    reaches the demo's within ``cfg.area_tolerance``. ``T_world_ee``: [N, 4, 4] TCP poses (default the scene's
+    scripted scan). Returns ``(Heightmap [K, rows, cols], frames_used int[K], v_trace int[K, N])``."""
+    if T_world_ee is None:
+        T_world_ee = default_scan_poses(scene)
+    T_world_ee = jnp.asarray(T_world_ee, jnp.float32)
+    return _explore_batch(scene, data, T_world_ee, demo.spec, jnp.float32(demo.v_demo),
+                          jnp.float32(cfg.area_tolerance), float(demo.object_threshold))
+
+
+def _touches_border(h, threshold, cells):
+    m = object_mask(h, threshold)
+    inner = jnp.zeros_like(m).at[..., cells:-cells, cells:-cells].set(True) if cells > 0 else jnp.ones_like(m)
+    return jnp.any(m & ~inner, axis=(-2, -1))
+
+
+def align_and_repeat(scene, demo: Demo, poses, task: str, cfg: LiveConfig = LiveConfig(),
+                     abank: AlignBank | None = None, explore_poses=None) -> LiveResult:
+    """The live phase in K scenes at once (see the module docstring).
+
+    Args:
+      scene: the ``arj.sim`` scene the demo was recorded in (one model for demo and live scenes).
+      demo: the ``Demo`` (only its scan-derived map, start pose and actions are used).
+      poses: float[K, 3] live object poses (x, y, yaw) -- used to build the scenes and to score them, never
+        by the method.
+      task: "reach" or the scene's task.
+      abank: a prebuilt ``make_align_bank(demo.h_demo, demo.spec)`` (built here if None).
+      explore_poses: [N, 4, 4] exploration TCP poses (default the scripted scan).
+    Returns a ``LiveResult``.
+    """
+    poses = jnp.asarray(poses, jnp.float32)
+    data = sim.live_data(scene, poses)
+    if abank is None:
+        abank = make_align_bank(demo.h_demo, demo.spec, threshold=demo.object_threshold)
+    hm, used, v_trace = explore_scan(scene, data, demo, explore_poses, cfg)
+    al = align_batch(abank, hm.height)
+    jax.block_until_ready(al.T)
+    t0 = time.perf_counter()
+    jax.block_until_ready(align_batch(abank, hm.height).T)
+    align_ms = (time.perf_counter() - t0) * 1000.0 / poses.shape[0]
+    refused = (~al.valid) | (al.confidence < cfg.min_confidence) | _touches_border(hm.height, demo.object_threshold,
+                                                                                  cfg.border_cells)
+    X = jnp.asarray(demo.X_demo_start, jnp.float32)
+    T_start = al.T @ X
+    # true target of the alignment: the true object motion applied to the demo start pose
+    T_obj_demo = sim.object_T(scene, scene.data0)
+    T_true = jax.vmap(lambda d: sim.object_T(scene, d))(data) @ invert(T_obj_demo)
+    a_pos, a_yaw = _pose_error(T_start, T_true @ X)
+    # refused scenes do not act: they get their own start pose as target and the outcome is masked
+    T_start = jnp.where(refused[:, None, None], jax.vmap(lambda d: sim.ee_pose(scene, d))(data), T_start)
+    ok, pos, yaw = _check_outcome(scene, task, data, T_start, demo.actions, cfg)
+    refused = np.asarray(refused)
+    return LiveResult(poses=np.asarray(poses), refused=refused, success=ok & ~refused, pos_err_mm=pos,
+                      yaw_err_deg=yaw, align_pos_err_mm=np.asarray(a_pos), align_yaw_err_deg=np.asarray(a_yaw),
+                      frames_used=np.asarray(used), v_live=np.asarray(v_trace[jnp.arange(poses.shape[0]), used - 1]),
+                      confidence=np.asarray(al.confidence), score=np.asarray(al.score),
+                      dyaw_deg=np.asarray(al.dyaw_deg), T=np.asarray(al.T), scores=np.asarray(al.scores),
+                      angles_deg=np.asarray(al.angles_deg[0]), h_live=np.asarray(hm.height),
+                      align_ms_per_scene=float(align_ms))

@@ -1,0 +1,38 @@
+"""Layer 2 simulation: MJX table-top scenes, batched depth renders, the floating gripper, task checks.
+
+Modules: ``objects`` (MjSpec object builders + metadata), ``scene`` (scene construction, live-scene
+sampling), ``gripper`` (gripper model, kinematic pose setter, velocity / pose-target control),
+``physics`` (batched stepping helpers), ``tasks`` (success checks), ``scan`` (scripted scan, ground-truth
+orthographic render), ``camera`` (batched pure-JAX depth camera).
+"""
+from arj.sim.objects import (OBJECT_NAMES, REACH_OBJECTS, TASK_OBJECTS, DistractorInfo, ObjectInfo, add_object,
+                             object_info)
+from arj.sim.gripper import (GripperConfig, GripperInfo, camera_pose, check_action, ee_pose, facing_down, fk, ik,
+                             integrate_twists, move_to_pose, rollout, se3_exp, set_gripper_pose, step, step_to_pose)
+from arj.sim.scene import (START_HEIGHT, Scene, SceneInfo, default_workspace, heightmap_spec, live_data,
+                           make_scene, object_pose, object_T, render_mask, reset, sample_distractor_poses,
+                           sample_live_poses, set_distractor_poses, set_object_pose)
+from arj.sim.tasks import (ReachError, button_depression, button_pressed, drawer_opened, drawer_opening,
+                           gripper_closed, mug_lifted,
+                           reach_error, reach_reference, task_success)
+from arj.sim.scan import (Scan, default_scan_height, default_scan_poses, fuse_scan, ortho_heightmap, render_views,
+                          scan, scan_poses)
+from arj.sim.camera import DepthRender, render_depth, render_depth_scenes
+from arj.sim.physics import batched_move_to_pose, batched_rollout, batched_step, make_batched_step
+
+__all__ = [
+    "OBJECT_NAMES", "REACH_OBJECTS", "TASK_OBJECTS", "DistractorInfo", "ObjectInfo", "add_object", "object_info",
+    "GripperConfig", "GripperInfo", "camera_pose", "check_action", "ee_pose", "facing_down", "fk", "ik",
+    "integrate_twists",
+    "move_to_pose", "rollout", "se3_exp", "set_gripper_pose", "step", "step_to_pose",
+    "START_HEIGHT", "Scene", "SceneInfo", "default_workspace", "heightmap_spec", "live_data", "make_scene",
+    "object_pose", "object_T", "render_mask", "reset", "sample_distractor_poses", "sample_live_poses",
+    "set_distractor_poses", "set_object_pose",
+    "ReachError", "button_depression", "button_pressed", "drawer_opened", "drawer_opening", "gripper_closed",
+    "mug_lifted",
+    "reach_error", "reach_reference", "task_success",
+    "Scan", "default_scan_height", "default_scan_poses", "fuse_scan", "ortho_heightmap", "render_views", "scan",
+    "scan_poses",
+    "DepthRender", "render_depth", "render_depth_scenes",
+    "batched_move_to_pose", "batched_rollout", "batched_step", "make_batched_step",
+]

@@ -1,0 +1,601 @@
+"""Layer 2: batched pure-JAX depth camera over an MJX (or MuJoCo) model.
+
+``render_depth`` casts one ray through every pixel centre of a pinhole camera (OpenCV frame: x right,
+y down, z along the optical axis) against the model's geoms and returns the z-depth, the geom id and a
+flat-shaded grey / colour image. It reproduces MuJoCo C's ``mj_ray`` / ``mj_multiRay`` geometry
+(``engine_ray.c``) for the geom types arj builds scenes from:
+
+* plane  -- one-sided (hit only from its +z side, as in C); finite where ``size[0]``/``size[1]`` > 0
+  (``|x| <= size[0]``, ``|y| <= size[1]`` in the plane frame), infinite along an axis whose size is <= 0;
+* sphere, capsule, box, ellipsoid -- closed surfaces; from inside one, the exit point is returned, as in C.
+
+Cylinders, meshes, height fields and SDF geoms are refused with a ``ValueError`` naming the geom (mask
+them out with ``geom_mask`` if they need not be seen). Like C, geoms whose colour alpha is 0 (material
+alpha where the geom has a material) are invisible to rays.
+
+Agreement with C: on the scenes of ``tests/test_camera.py`` and ``benchmarks/depth_render.py`` depth agrees
+with ``mj_ray`` to ~1e-5 m on every pixel. Stock ``mj_multiRay`` (MuJoCo 4.0.1) differs on a few pixels of
+bodies whose inertial frame is rotated: it culls a body by a bounding sphere centred at
+``bvh_aabb[:3] + xipos`` without rotating that inertial-frame offset, and so misses real hits there.
+
+How it is fast (see issue 3): the per-pixel computation for (up to ``GEOMS_PER_KERNEL``) geoms of a tile
+of pixels is one XLA elementwise fusion. Every per-image, per-geom quantity (the geom-local ray origin and the 3x3 map
+from the camera-frame pixel direction ``(x, y, 1)`` to the geom-local direction) is computed once
+outside the pixel loop, so per pixel and geom only a few fused multiply-adds, one divide (and one square
+root per quadric surface) remain; every divide and square root has exactly one user, so XLA never
+materialises a full-size intermediate. The box slab test compares fractions by cross-multiplication;
+sphere and capsule discriminants are written as ``A r^2 - |D x P|^2`` (no float32 cancellation at the
+silhouette); the nearest hit's depth and its geom index are packed into one int32 (depth bits with the
+low ``id_bits`` bits replaced by the index) so a single min-reduction over geoms finds both. The packing
+costs at most ``2**(id_bits-1)`` float32 ulps of depth (about 2e-6 m at 1 m for 32 geoms). Tiles of
+``chunk`` rays are iterated with ``lax.map`` so XLA temporaries stay bounded (a few bytes per ray).
+
+Shading: ``gray`` = Rec.601 luma of the geom colour (``geom_rgba``, or the material's ``mat_rgba`` when
+the geom has a material and the default geom colour), times ``ambient + (1 - ambient) * max(0, -n . L)``
+when a world-frame light direction ``light`` (the direction the light travels) is given, else flat
+(times 1). ``rgb`` is the same with the colour's r, g, b. Pixels with no hit are 0 in every output
+except ``geom_id`` (-1).
+"""
+from __future__ import annotations
+
+import math
+from functools import partial
+from typing import NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from arj.geometry import DEFAULT_MAX_DEPTH, Intrinsics
+
+__all__ = ["DepthRender", "GeomTable", "geom_table", "render_depth", "render_depth_scenes",
+           "render_geoms", "PLANE", "SPHERE", "CAPSULE", "ELLIPSOID", "BOX", "SUPPORTED_TYPES"]
+
+# mjtGeom values
+PLANE, HFIELD, SPHERE, CAPSULE, ELLIPSOID, CYLINDER, BOX, MESH, SDF = 0, 1, 2, 3, 4, 5, 6, 7, 8
+SUPPORTED_TYPES = (PLANE, SPHERE, CAPSULE, ELLIPSOID, BOX)
+_TYPE_NAMES = {0: "plane", 1: "hfield", 2: "sphere", 3: "capsule", 4: "ellipsoid", 5: "cylinder",
+               6: "box", 7: "mesh", 8: "sdf"}
+_DEFAULT_GEOM_RGBA = (0.5, 0.5, 0.5, 1.0)
+_MISS = np.int32(np.iinfo(np.int32).max)
+DEFAULT_CHUNK = 8192  # rays per tile on CPU (a few rows of a 320 x 180 image)
+DEFAULT_AMBIENT = 0.3
+GEOMS_PER_KERNEL = 16  # geoms fused into one kernel; the running packed minimum chains the kernels of a tile
+
+
+class DepthRender(NamedTuple):
+    """One rendered batch.
+
+    depth: float32[B, H, W] z-depth in meters in the OpenCV camera frame; 0.0 where the ray hits nothing
+      within ``max_depth`` (``arj.geometry`` reads 0 as "no reading").
+    geom_id: int32[B, H, W] MuJoCo geom id of the nearest hit; -1 where there is none.
+    gray: float32[B, H, W] in [0, 1], luma of the hit geom's colour (times a Lambert term if a light was
+      given); 0 where there is no hit.
+    rgb: float32[B, H, W, 3] in [0, 1], the same shading in colour; ``None`` unless ``with_rgb=True``.
+    """
+
+    depth: jax.Array
+    geom_id: jax.Array
+    gray: jax.Array
+    rgb: jax.Array | None
+
+
+class GeomTable(NamedTuple):
+    """Static per-model geometry of the geoms a camera can see, extracted once from a model.
+
+    ids: int32[G] MuJoCo geom ids (numpy, static); types: tuple of G mjtGeom ints (static);
+    size: float32[G, 3] geom sizes in meters; rgba: float32[G, 4] colours in [0, 1].
+    """
+
+    ids: np.ndarray
+    types: tuple
+    size: jax.Array
+    rgba: jax.Array
+
+
+class _Static(NamedTuple):
+    types: tuple
+    ids: tuple
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+    imgs_per_tile: int
+    rows_per_tile: int
+    max_depth: float
+    with_rgb: bool
+    shaded: bool
+    ambient: float
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Model -> geometry table
+# ----------------------------------------------------------------------------------------------------------
+def _np(x):
+    return np.asarray(x)
+
+
+def geom_table(model, geom_mask=None, geomgroup: Sequence[bool] | None = None) -> GeomTable:
+    """The geoms of ``model`` (``mjx.Model`` or ``mujoco.MjModel``) that rays may hit.
+
+    A geom is kept when it is visible to MuJoCo's rays (colour alpha != 0, see module docstring), and
+    ``geom_mask[g]`` (bool[ngeom], None = all) is True, and its group ``g`` has ``geomgroup[g]`` True
+    (sequence of 6 bools as in ``mj_ray``; None = all groups).
+    Raises ``ValueError`` for a kept geom whose type the caster does not handle (cylinder, mesh, hfield, sdf).
+    """
+    gtype = _np(model.geom_type).astype(np.int64)
+    ngeom = int(gtype.shape[0])
+    keep = np.ones(ngeom, bool)
+    if geom_mask is not None:
+        mask = np.asarray(geom_mask)
+        if mask.shape != (ngeom,) or mask.dtype != np.bool_:
+            raise ValueError(f"geom_mask has shape {mask.shape} and dtype {mask.dtype}: expected bool[{ngeom}]")
+        keep &= mask
+    if geomgroup is not None:
+        gg = np.asarray(geomgroup).astype(bool)
+        if gg.shape != (6,):
+            raise ValueError(f"geomgroup={geomgroup!r}: expected 6 booleans, one per geom group")
+        grp = np.clip(_np(model.geom_group).astype(np.int64), 0, 5)
+        keep &= gg[grp]
+    matid = _np(model.geom_matid).astype(np.int64)
+    geom_rgba = jnp.asarray(model.geom_rgba, jnp.float32).reshape(ngeom, 4)
+    mat_rgba = jnp.asarray(model.mat_rgba, jnp.float32).reshape(-1, 4)
+    # Visibility (ray_eliminate in engine_ray.c) needs concrete colours.
+    try:
+        alpha = np.where(matid >= 0, np.asarray(mat_rgba)[np.maximum(matid, 0), 3] if mat_rgba.shape[0] else 1.0,
+                         np.asarray(geom_rgba)[:, 3])
+        keep &= alpha != 0
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        pass  # traced colours: every geom counts as visible
+    ids = np.nonzero(keep)[0].astype(np.int32)
+    for g in ids:
+        t = int(gtype[g])
+        if t not in SUPPORTED_TYPES:
+            name = ""
+            try:
+                import mujoco
+                name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, int(g)) or ""
+            except Exception:  # mjx.Model has names differently; the id is enough
+                name = _geom_name(model, int(g))
+            raise ValueError(
+                f"geom {int(g)} {name!r} has type {_TYPE_NAMES.get(t, t)}: the depth camera handles only "
+                "plane, sphere, capsule, ellipsoid and box geoms; rebuild it from those or exclude it with geom_mask")
+    size = jnp.asarray(model.geom_size, jnp.float32).reshape(ngeom, 3)[ids]
+    # Colour: material colour where the geom has a material and the default geom colour (MuJoCo's rule).
+    if mat_rgba.shape[0]:
+        is_default = jnp.all(geom_rgba == jnp.asarray(_DEFAULT_GEOM_RGBA, jnp.float32), axis=-1)
+        use_mat = jnp.asarray(matid >= 0) & is_default
+        rgba = jnp.where(use_mat[:, None], mat_rgba[np.maximum(matid, 0)], geom_rgba)
+    else:
+        rgba = geom_rgba
+    return GeomTable(ids=ids, types=tuple(int(gtype[g]) for g in ids), size=size, rgba=jnp.clip(rgba[ids], 0.0, 1.0))
+
+
+def _geom_name(model, g: int) -> str:
+    try:
+        adr = int(_np(model.name_geomadr)[g])
+        raw = bytes(_np(model.names))
+        return raw[adr:raw.index(b"\0", adr)].decode()
+    except Exception:
+        return ""
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Per-image, per-geom parameters (small arrays; computed once outside the pixel loop)
+# ----------------------------------------------------------------------------------------------------------
+def _params(types, size, geom_xpos, geom_xmat, T_world_cam):
+    """float32[B, G, 3] p (camera centre in the geom frame), float32[B, G, 3, 3] M (geom-local direction
+    of the camera-frame pixel direction r = (x, y, 1): l = M r), bool[B, G] inside."""
+    R = T_world_cam[:, :3, :3]
+    o = T_world_cam[:, :3, 3]
+    Gm = geom_xmat  # [B, G, 3, 3], local -> world
+    p = jnp.einsum("bgji,bgj->bgi", Gm, o[:, None, :] - geom_xpos)
+    M = jnp.einsum("bgji,bjk->bgik", Gm, R)
+    tarr = np.asarray(types)
+    s = size[None]
+    # inside tests (C returns the exit point from inside a closed surface)
+    ins_sphere = jnp.sum(p * p, -1) < s[..., 0] ** 2
+    ins_ell = jnp.sum((p / jnp.where(s > 0, s, 1.0)) ** 2, -1) < 1.0
+    pz_cl = jnp.clip(p[..., 2], -s[..., 1], s[..., 1])
+    ins_caps = p[..., 0] ** 2 + p[..., 1] ** 2 + (p[..., 2] - pz_cl) ** 2 < s[..., 0] ** 2
+    ins_box = jnp.all(jnp.abs(p) <= s, -1)
+    inside = jnp.select([jnp.asarray(tarr == SPHERE), jnp.asarray(tarr == ELLIPSOID),
+                         jnp.asarray(tarr == CAPSULE), jnp.asarray(tarr == BOX)],
+                        [ins_sphere, ins_ell, ins_caps, ins_box], False)
+    return p, M, inside
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The pixel kernel
+# ----------------------------------------------------------------------------------------------------------
+def _aff(m, x, y):
+    """m: (a, b, c) scalars (broadcast) -> a x + b y + c."""
+    return m[0] * x + m[1] * y + m[2]
+
+
+def _geom_hit(t, g, x, y, A, p, M, inside, size):
+    """(num, den, hit) for geom index ``g`` of type ``t``: depth = num / den where hit.
+    x, y: float32[..., TH, W] pixel direction components; A = x^2 + y^2 + 1."""
+    pg = [p[..., g, i] for i in range(3)]
+    Mg = [[M[..., g, i, j] for j in range(3)] for i in range(3)]
+    ing = inside[..., g]
+    sgn_in = jnp.where(ing, 1.0, -1.0)  # root choice: near (-) from outside, far (+) from inside
+
+    def bc(v):  # scalar per image -> broadcast against [ipt, TH, W]
+        return v[..., None, None]
+
+    sraw = [size[..., g, i] for i in range(3)]  # [ipt]
+    sg = [bc(v) for v in sraw]
+
+    if t == PLANE:
+        lz = _aff([bc(Mg[2][j]) for j in range(3)], x, y)
+        pz = bc(pg[2])
+        hit = (lz < 0.0) & (pz >= 0.0)
+        alz = jnp.abs(lz)
+        for a in (0, 1):
+            # |p_a + t l_a| <= size_a  with t = -pz / lz  <=>  |p_a lz - pz l_a| <= size_a |lz|
+            coef = [bc(pg[a] * Mg[2][j] - pg[2] * Mg[a][j]) for j in range(3)]
+            e = _aff(coef, x, y)
+            hit = hit & ((sg[a] <= 0.0) | (jnp.abs(e) <= sg[a] * alz))
+        return -pz, lz, hit
+
+    if t == SPHERE:
+        # camera-frame offset w = R^T (o - c) = M^T p (the geom rotation cancels)
+        w = [bc(sum(Mg[i][j] * pg[i] for i in range(3))) for j in range(3)]
+        b = w[0] * x + w[1] * y + w[2]
+        c0 = y * w[2] - w[1]
+        c1 = w[0] - x * w[2]
+        c2 = x * w[1] - y * w[0]
+        disc = A * (sg[0] * sg[0]) - (c0 * c0 + c1 * c1 + c2 * c2)
+        num = -b + bc(sgn_in) * jnp.sqrt(jnp.maximum(disc, 0.0))
+        return num, A, (disc >= 0.0) & (num >= 0.0)
+
+    if t == ELLIPSOID:
+        inv = [1.0 / jnp.where(sraw[i] > 0, sraw[i], 1.0) for i in range(3)]
+        L = [_aff([bc(Mg[i][j] * inv[i]) for j in range(3)], x, y) for i in range(3)]
+        P = [bc(pg[i] * inv[i]) for i in range(3)]
+        Ae = L[0] * L[0] + L[1] * L[1] + L[2] * L[2]
+        b = L[0] * P[0] + L[1] * P[1] + L[2] * P[2]
+        c0 = L[1] * P[2] - L[2] * P[1]
+        c1 = L[2] * P[0] - L[0] * P[2]
+        c2 = L[0] * P[1] - L[1] * P[0]
+        disc = Ae - (c0 * c0 + c1 * c1 + c2 * c2)
+        num = -b + bc(sgn_in) * jnp.sqrt(jnp.maximum(disc, 0.0))
+        return num, Ae, (disc >= 0.0) & (num >= 0.0)
+
+    if t == CAPSULE:
+        r, h = sg[0], sg[1]
+        lx = _aff([bc(Mg[0][j]) for j in range(3)], x, y)
+        ly = _aff([bc(Mg[1][j]) for j in range(3)], x, y)
+        lz = _aff([bc(Mg[2][j]) for j in range(3)], x, y)
+        px, py, pz = bc(pg[0]), bc(pg[1]), bc(pg[2])
+        si = bc(sgn_in)
+        # l x p, affine in (x, y)
+        cp0 = _aff([bc(pg[2] * Mg[1][j] - pg[1] * Mg[2][j]) for j in range(3)], x, y)
+        cp1 = _aff([bc(pg[0] * Mg[2][j] - pg[2] * Mg[0][j]) for j in range(3)], x, y)
+        cp2 = _aff([bc(pg[1] * Mg[0][j] - pg[0] * Mg[1][j]) for j in range(3)], x, y)
+        lp = _aff([bc(sum(pg[i] * Mg[i][j] for i in range(3))) for j in range(3)], x, y)
+        # round side: A' t^2 + 2 b' t + c' = 0 in the xy plane; disc' = A' r^2 - (l x p)_z^2
+        As = lx * lx + ly * ly
+        bs = lp - lz * pz
+        ds = As * (r * r) - cp2 * cp2
+        ns = -bs + si * jnp.sqrt(jnp.maximum(ds, 0.0))
+        hit_s = (ds >= 0.0) & (ns >= 0.0) & (As > 0.0) & (jnp.abs(pz * As + ns * lz) <= h * As)
+        # caps: spheres at (0, 0, +-h); l x (p -+ h e_z) = l x p -+ h (ly, -lx, 0)
+        nums = []
+        for sgn in (1.0, -1.0):
+            e0 = cp0 - (sgn * h) * ly
+            e1 = cp1 + (sgn * h) * lx
+            dc = A * (r * r) - (e0 * e0 + e1 * e1 + cp2 * cp2)
+            nc = -(lp - (sgn * h) * lz) + si * jnp.sqrt(jnp.maximum(dc, 0.0))
+            axial = (pz - sgn * h) * A + nc * lz  # (z_hit -+ h) * A
+            hemi = axial >= 0.0 if sgn > 0 else axial <= 0.0
+            ok = (dc >= 0.0) & (nc >= 0.0) & hemi
+            nums.append(jnp.where(ok, nc, jnp.inf))
+        nc = jnp.minimum(nums[0], nums[1])
+        hit_c = nc < jnp.inf
+        # side vs cap: ns / As < nc / A  <=>  ns A < nc As  (both denominators > 0)
+        use_s = hit_s & (~hit_c | (ns * A < nc * As))
+        num = jnp.where(use_s, ns, nc)
+        den = jnp.where(use_s, As, A)
+        return num, den, hit_s | hit_c
+
+    if t == BOX:
+        L = [_aff([bc(Mg[i][j]) for j in range(3)], x, y) for i in range(3)]
+        aL = [jnp.abs(v) for v in L]
+        # entry faces from outside (side -sign(l_i)), exit faces from inside (side +sign(l_i))
+        s_eff = [bc(jnp.where(ing, sraw[i], -sraw[i])) for i in range(3)]
+        num = den = None
+        hit = None
+        for i in range(3):
+            j, k = [a for a in range(3) if a != i]
+            n_i = jnp.where(L[i] >= 0.0, s_eff[i], -s_eff[i]) - bc(pg[i])
+            # hit point on the face plane: p_j + (n_i / l_i) l_j; |.| <= s_j  <=> |p_j l_i + n_i l_j| <= s_j |l_i|
+            ej = bc(pg[j]) * L[i] + n_i * L[j]
+            ek = bc(pg[k]) * L[i] + n_i * L[k]
+            hi = ((n_i * L[i] >= 0.0) & (aL[i] > 0.0) & (jnp.abs(ej) <= sg[j] * aL[i])
+                  & (jnp.abs(ek) <= sg[k] * aL[i]))
+            if num is None:
+                num, den, hit = n_i, L[i], hi
+            else:
+                num = jnp.where(hit, num, n_i)
+                den = jnp.where(hit, den, L[i])
+                hit = hit | hi
+        return num, den, hit
+
+    raise ValueError(f"geom type {t}: unsupported")  # geom_table refuses these earlier
+
+
+def _id_bits(n: int) -> int:
+    return max(1, int(math.ceil(math.log2(max(n, 2)))))
+
+
+def _tile_packed(st: _Static, x, y, p, M, inside, size, go):
+    """Nearest hit of one tile, packed: int32[ipt, TH, W] = depth bits with the geom index in the low
+    ``id_bits`` bits (``_MISS`` where nothing is hit). x: float32[1, 1, W], y: float32[1, TH, 1]; per-image
+    params [ipt, G, ...]; ``go``: a traced True.
+
+    Each group of ``GEOMS_PER_KERNEL`` geoms is one fused XLA kernel that is the single consumer of its
+    divides and square roots. Groups after the first run inside ``lax.cond(go, ...)``: a conditional is a
+    fusion boundary XLA keeps (it strips optimization barriers), and XLA:CPU stops vectorising a single
+    fusion of ~40 geoms (10x slower)."""
+    low = np.int32((1 << _id_bits(len(st.types))) - 1)
+    A = x * x + y * y + 1.0
+
+    def group(best, g0):
+        for g in range(g0, min(g0 + GEOMS_PER_KERNEL, len(st.types))):
+            num, den, hit = _geom_hit(st.types[g], g, x, y, A, p, M, inside, size)
+            bits = lax.bitcast_convert_type(num / den, jnp.int32) & np.int32(0x7FFFFFFF)
+            packed = jnp.where(hit, (bits & ~low) | np.int32(g), _MISS)
+            best = packed if best is None else jnp.minimum(best, packed)
+        return best
+
+    best = group(None, 0)
+    for g0 in range(GEOMS_PER_KERNEL, len(st.types), GEOMS_PER_KERNEL):
+        best = lax.cond(go, partial(group, g0=g0), lambda b: b, best)
+    return best
+
+
+def _decode(st: _Static, best, x, y, p, M, size, rgba, light_cam):
+    """Packed tile -> (depth, geom_id, gray, rgb|None) for that tile."""
+    k = _id_bits(len(st.types))
+    low = np.int32((1 << k) - 1)
+    local = best & low
+    depth = lax.bitcast_convert_type((best & ~low) | np.int32(1 << (k - 1)), jnp.float32)
+    hit = (best != _MISS) & jnp.isfinite(depth) & (depth <= st.max_depth)
+    depth = jnp.where(hit, depth, 0.0)
+    ids = jnp.asarray(np.asarray(st.ids, np.int32))
+    geom_id = jnp.where(hit, ids[local], -1)
+    shade = jnp.where(hit, 1.0, 0.0)
+    if st.shaded:
+        shade = shade * _lambert(st, local, depth, x, y, p, M, size, light_cam)
+    luma = rgba[:, 0] * 0.299 + rgba[:, 1] * 0.587 + rgba[:, 2] * 0.114  # [G]
+    gray = luma[local] * shade
+    rgb = rgba[:, :3][local] * shade[..., None] if st.with_rgb else None
+    return depth, geom_id, gray, rgb
+
+
+def _lambert(st: _Static, local, depth, x, y, p, M, size, light_cam):
+    """ambient + (1 - ambient) max(0, -n . L) with the outward normal n at the hit (camera frame)."""
+    types = jnp.asarray(np.asarray(st.types, np.int32))[local]
+    ipt = p.shape[0]
+    bidx = jnp.arange(ipt)[:, None, None]
+    pg = p[bidx, local]  # [ipt, TH, W, 3]
+    Mg = M[bidx, local]  # [ipt, TH, W, 3, 3]
+    sz = size[bidx, local]
+    r = jnp.stack(jnp.broadcast_arrays(x, y, jnp.ones_like(x)), -1)
+    r = jnp.broadcast_to(r, pg.shape)
+    l = jnp.einsum("...ij,...j->...i", Mg, r)
+    hpt = pg + depth[..., None] * l  # local hit point
+    safe = jnp.where(sz > 0, sz, 1.0)
+    n_ell = hpt / (safe * safe)
+    n_caps = hpt.at[..., 2].set(hpt[..., 2] - jnp.clip(hpt[..., 2], -sz[..., 1], sz[..., 1]))
+    rel = jnp.abs(hpt) / safe
+    ax = jnp.argmax(rel, -1)
+    n_box = jax.nn.one_hot(ax, 3, dtype=hpt.dtype) * jnp.sign(hpt)
+    n_plane = jnp.broadcast_to(jnp.asarray([0.0, 0.0, 1.0], hpt.dtype), hpt.shape)
+    t = types[..., None]
+    n = jnp.where(t == PLANE, n_plane, jnp.where(t == BOX, n_box, jnp.where(t == CAPSULE, n_caps, n_ell)))
+    n_cam = jnp.einsum("...ji,...j->...i", Mg, n)  # M^T n: local -> camera frame
+    n_cam = n_cam / jnp.maximum(jnp.linalg.norm(n_cam, axis=-1, keepdims=True), 1e-12)
+    lam = jnp.maximum(0.0, -jnp.sum(n_cam * light_cam[:, None, None, :], -1))
+    return st.ambient + (1.0 - st.ambient) * lam
+
+
+@partial(jax.jit, static_argnames=("st",))
+def _render(size, rgba, geom_xpos, geom_xmat, T_world_cam, light, st: _Static):
+    B = T_world_cam.shape[0]
+    H, W = st.height, st.width
+    ipt, th = st.imgs_per_tile, st.rows_per_tile
+    n_rt = H // th
+    T = T_world_cam.astype(jnp.float32)
+    p, M, inside = _params(st.types, size, geom_xpos.astype(jnp.float32), geom_xmat.astype(jnp.float32), T)
+    light_cam = jnp.einsum("bji,j->bi", T[:, :3, :3], light)  # R^T L
+    x = ((jnp.arange(W, dtype=jnp.float32) - st.cx) * (1.0 / st.fx))[None, None, :]
+
+    # per-tile parameters as lax.map inputs (small: [n_it, ipt, G, ...]); tile i is rows v0.. of images b0..
+    def per_tile(a):
+        a = a.reshape((B // ipt, ipt) + a.shape[1:])
+        return jnp.repeat(a, n_rt, axis=0) if n_rt > 1 else a
+
+    v0 = jnp.tile(jnp.arange(n_rt, dtype=jnp.float32) * th, B // ipt)
+    # one parameter array per tile, [n_it, ipt, G, 16] = p (3), M (9), inside (1), size (3): a single
+    # operand of the fused kernel whatever the number of geoms
+    G = p.shape[1]
+    P = jnp.concatenate([p, M.reshape(B, G, 9), inside[..., None].astype(jnp.float32),
+                         jnp.broadcast_to(size[None], (B, G, 3))], -1)
+    tiles = (v0, per_tile(P), per_tile(light_cam))
+
+    def unpack(Pt):
+        return Pt[..., 0:3], Pt[..., 3:12].reshape(Pt.shape[:-1] + (3, 3)), Pt[..., 12] > 0.5, Pt[..., 13:16]
+    rows = jnp.arange(th, dtype=jnp.float32)
+
+    def ycoord(v):
+        return ((rows + v - st.cy) * (1.0 / st.fy))[None, :, None]
+
+    def cast(a):
+        v, Pt, _ = a
+        pt, Mt, it, szt = unpack(Pt)
+        return _tile_packed(st, x, ycoord(v), pt, Mt, it, szt, v >= 0.0)
+
+    # pass 1: one fused kernel per tile -> packed int32 (the only full-size temporary, 4 B per ray)
+    packed = lax.map(cast, tiles)
+    # a hint to keep pass 2 out of pass 1's fusion; XLA:CPU strips it, which is why render_geoms always
+    # makes >= 2 tiles (a one-trip loop is inlined, and then pass 1 no longer fuses)
+    packed = lax.optimization_barrier(packed)
+
+    def decode(a):
+        (v, Pt, lt), best = a
+        pt, Mt, _, szt = unpack(Pt)
+        return _decode(st, best, x, ycoord(v), pt, Mt, szt, rgba, lt)
+
+    # pass 2: decode depth, geom id and shading tile by tile
+    depth, gid, gray, rgb = lax.map(decode, (tiles, packed))
+
+    def fold(a):  # [n_it, ipt, th, W, ...] -> [B, H, W, ...]
+        return a.reshape((B, H, W) + a.shape[4:])
+
+    return DepthRender(fold(depth), fold(gid), fold(gray), None if rgb is None else fold(rgb))
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Public API
+# ----------------------------------------------------------------------------------------------------------
+def _largest_divisor_at_most(n: int, cap: int) -> int:
+    cap = max(1, min(n, cap))
+    for d in range(cap, 0, -1):
+        if n % d == 0:
+            return d
+    return 1
+
+
+def _check_intrinsics(intrinsics):
+    if not isinstance(intrinsics, Intrinsics):
+        raise ValueError(f"intrinsics={intrinsics!r}: expected an arj.geometry.Intrinsics")
+    for name in ("fx", "fy"):
+        v = float(getattr(intrinsics, name))
+        if not (v > 0 and math.isfinite(v)):
+            raise ValueError(f"intrinsics.{name}={v!r}: expected a positive focal length in pixels")
+
+
+def render_geoms(table: GeomTable, geom_xpos, geom_xmat, T_world_cam, intrinsics: Intrinsics, *,
+                 max_depth: float = DEFAULT_MAX_DEPTH, chunk: int = DEFAULT_CHUNK, with_rgb: bool = False,
+                 light=None, ambient: float = DEFAULT_AMBIENT) -> DepthRender:
+    """Core caster: B images, image b seeing the geoms of ``table`` posed by ``geom_xpos[b]``/``geom_xmat[b]``.
+
+    Args:
+      table: ``geom_table(model, ...)`` (static geometry).
+      geom_xpos: float[B, ngeom, 3] world positions (m) of ALL model geoms (``data.geom_xpos``, batched).
+      geom_xmat: float[B, ngeom, 3, 3] (or [B, ngeom, 9]) world rotations (local -> world).
+      T_world_cam: float[B, 4, 4] camera poses, OpenCV camera frame -> world.
+      intrinsics: pinhole ``Intrinsics``; rays pass through pixel centres at integer (u, v), direction
+        ``((u - cx) / fx, (v - cy) / fy, 1)`` in the camera frame.
+      max_depth: hits farther than this z-depth (m) are "no hit".
+      chunk: rays per tile of the ``lax.map`` loop (bounds XLA temporaries); a tile is a block of whole
+        rows of one image, or of whole images when ``chunk`` >= H * W.
+      with_rgb: also return the colour image.
+      light: None (flat shading) or float[3] world direction the light travels, e.g. (0, 0, -1).
+      ambient: ambient fraction of the Lambert shading, in [0, 1].
+    Returns: ``DepthRender`` (see its docstring).
+    """
+    _check_intrinsics(intrinsics)
+    T = jnp.asarray(T_world_cam)
+    if T.ndim != 3 or T.shape[1:] != (4, 4):
+        raise ValueError(f"T_world_cam.shape={tuple(T.shape)}: expected (B, 4, 4)")
+    B = int(T.shape[0])
+    xpos = jnp.asarray(geom_xpos)
+    xmat = jnp.asarray(geom_xmat)
+    if xpos.ndim != 3 or xpos.shape[0] != B or xpos.shape[2] != 3:
+        raise ValueError(f"geom_xpos.shape={tuple(xpos.shape)}: expected (B={B}, ngeom, 3)")
+    ngeom = xpos.shape[1]
+    xmat = xmat.reshape(xmat.shape[:2] + (3, 3)) if xmat.ndim == 3 else xmat
+    if xmat.shape != (B, ngeom, 3, 3):
+        raise ValueError(f"geom_xmat.shape={tuple(jnp.asarray(geom_xmat).shape)}: expected (B={B}, {ngeom}, 3, 3)")
+    if not (float(max_depth) > 0):
+        raise ValueError(f"max_depth={max_depth!r}: expected a positive distance in meters")
+    if int(chunk) < 1:
+        raise ValueError(f"chunk={chunk!r}: expected a positive number of rays per tile")
+    if not (0.0 <= float(ambient) <= 1.0):
+        raise ValueError(f"ambient={ambient!r}: expected a fraction in [0, 1]")
+    H, W = int(intrinsics.height), int(intrinsics.width)
+    if B == 0:
+        z = jnp.zeros((0, H, W), jnp.float32)
+        return DepthRender(z, jnp.zeros((0, H, W), jnp.int32), z, jnp.zeros((0, H, W, 3), jnp.float32) if with_rgb else None)
+    if len(table.types) == 0:
+        z = jnp.zeros((B, H, W), jnp.float32)
+        return DepthRender(z, jnp.full((B, H, W), -1, jnp.int32), z, jnp.zeros((B, H, W, 3), jnp.float32) if with_rgb else None)
+    chunk = int(chunk)
+    # At least two tiles where possible: XLA drops a one-trip loop and then no longer fuses the tile
+    # into one kernel (every divide and square root gets materialised, ~50x the temporaries).
+    if chunk >= H * W and B > 1:
+        ipt, th = _largest_divisor_at_most(B, min(chunk // (H * W), B // 2)), H
+    else:
+        ipt, th = 1, _largest_divisor_at_most(H, max(1, min(chunk // W, H // 2 if B == 1 else H)))
+    shaded = light is not None
+    if shaded:
+        try:
+            lv = np.asarray(light, np.float64)
+        except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+            lv = None  # traced light direction: checked by the caller
+        if lv is not None and (lv.shape != (3,) or not np.all(np.isfinite(lv)) or np.linalg.norm(lv) == 0):
+            raise ValueError(f"light={light!r}: expected a finite non-zero world direction float[3] or None")
+        light = jnp.asarray(light, jnp.float32)
+        light = light / jnp.linalg.norm(light)
+    else:
+        light = jnp.zeros(3, jnp.float32)
+    st = _Static(types=tuple(table.types), ids=tuple(int(i) for i in table.ids), fx=float(intrinsics.fx),
+                 fy=float(intrinsics.fy), cx=float(intrinsics.cx), cy=float(intrinsics.cy), width=W, height=H,
+                 imgs_per_tile=ipt, rows_per_tile=th, max_depth=float(max_depth), with_rgb=bool(with_rgb),
+                 shaded=shaded, ambient=float(ambient))
+    ids = np.asarray(table.ids)
+    return _render(jnp.asarray(table.size, jnp.float32), jnp.asarray(table.rgba, jnp.float32),
+                   xpos[:, ids], xmat[:, ids], T, light, st)
+
+
+def render_depth(model, data, T_world_cam, intrinsics: Intrinsics, *, max_depth: float = DEFAULT_MAX_DEPTH,
+                 geom_mask=None, geomgroup=None, chunk: int = DEFAULT_CHUNK, with_rgb: bool = False,
+                 light=None, ambient: float = DEFAULT_AMBIENT) -> DepthRender:
+    """Render ONE scene (``data`` unbatched: ``geom_xpos[ngeom, 3]``, ``geom_xmat[ngeom, 3, 3]``) from B
+    camera poses ``T_world_cam: float[B, 4, 4]`` (camera -> world, OpenCV camera frame).
+
+    ``model``: ``mjx.Model`` or ``mujoco.MjModel``; ``data``: ``mjx.Data`` or ``mujoco.MjData`` after forward
+    kinematics. ``geom_mask``: bool[ngeom] of geoms that may be hit (None = all visible geoms);
+    ``geomgroup``: 6 bools as in ``mj_ray`` (None = all groups). Other arguments as ``render_geoms``.
+    Returns ``DepthRender`` with arrays [B, H, W] (see its docstring). Depth is z-depth in meters, 0 = no hit.
+    """
+    T = jnp.asarray(T_world_cam)
+    if T.ndim == 2:
+        raise ValueError(f"T_world_cam.shape={tuple(T.shape)}: expected (B, 4, 4); add a leading batch axis")
+    _check_intrinsics(intrinsics)
+    table = geom_table(model, geom_mask, geomgroup)
+    xpos = jnp.asarray(data.geom_xpos)
+    xmat = jnp.asarray(data.geom_xmat)
+    if xpos.ndim != 2:
+        raise ValueError(f"data.geom_xpos.shape={tuple(xpos.shape)}: expected (ngeom, 3) (one scene); "
+                         "use render_depth_scenes for batched data")
+    B = T.shape[0] if T.ndim == 3 else 0
+    xmat = xmat.reshape(-1, 3, 3)
+    xpos_b = jnp.broadcast_to(xpos[None], (B,) + xpos.shape)
+    xmat_b = jnp.broadcast_to(xmat[None], (B,) + xmat.shape)
+    return render_geoms(table, xpos_b, xmat_b, T, intrinsics, max_depth=max_depth, chunk=chunk,
+                        with_rgb=with_rgb, light=light, ambient=ambient)
+
+
+def render_depth_scenes(model, data, T_world_cam, intrinsics: Intrinsics, *, max_depth: float = DEFAULT_MAX_DEPTH,
+                        geom_mask=None, geomgroup=None, chunk: int = DEFAULT_CHUNK, with_rgb: bool = False,
+                        light=None, ambient: float = DEFAULT_AMBIENT) -> DepthRender:
+    """Render B scenes, one camera each: ``data.geom_xpos: float[B, ngeom, 3]``, ``data.geom_xmat:
+    float[B, ngeom, 3, 3]`` (a vmapped ``mjx.Data``), ``T_world_cam: float[B, 4, 4]``. The model (geom types,
+    sizes, colours) is shared. Other arguments and the result as ``render_depth``."""
+    _check_intrinsics(intrinsics)
+    table = geom_table(model, geom_mask, geomgroup)
+    xpos = jnp.asarray(data.geom_xpos)
+    xmat = jnp.asarray(data.geom_xmat)
+    if xpos.ndim != 3:
+        raise ValueError(f"data.geom_xpos.shape={tuple(xpos.shape)}: expected (B, ngeom, 3) (batched scenes)")
+    xmat = xmat.reshape(xpos.shape[:2] + (3, 3))
+    return render_geoms(table, xpos, xmat, T_world_cam, intrinsics, max_depth=max_depth, chunk=chunk,
+                        with_rgb=with_rgb, light=light, ambient=ambient)

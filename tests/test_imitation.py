@@ -1,0 +1,105 @@
+"""Align-and-repeat end to end on small configs: experts, demo recording, live alignment, replay, refusal,
+and the reach / oneshot studies' result layout."""
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from arj import sim
+from arj.config import load_config
+from arj.geometry import se3_exp
+from arj.imitation.experts import Segment, expert_actions, segments_to_actions
+from arj.imitation.live import LiveConfig, align_and_repeat, record_demo
+
+SMALL_CAM = sim.GripperConfig(width=128, height=72)
+LIVE = LiveConfig(pixel_size=0.004)
+
+
+def _integrate(T0, actions, dt):
+    T = np.asarray(T0, np.float64)
+    for a in actions:
+        T = T @ np.asarray(se3_exp(a[:6] * dt), np.float64)
+    return T
+
+
+def test_segments_reach_their_goals_exactly():
+    T0 = np.asarray(sim.facing_down(0.0, 0.0, 0.5, 0.0), np.float64)
+    T1 = np.asarray(sim.facing_down(0.1, -0.05, 0.3, 0.6), np.float64)
+    T2 = np.asarray(sim.facing_down(-0.02, 0.04, 0.2, -0.3), np.float64)
+    acts = segments_to_actions(T0, [Segment(T1, 0.0), Segment(T2, 1.0, 1.0)], 0.05)
+    assert acts.shape[1] == 7 and set(np.unique(acts[:, 6])) == {0.0, 1.0}
+    n1 = int(np.sum(acts[:, 6] == 0.0))
+    np.testing.assert_allclose(_integrate(T0, acts[:n1], 0.05), T1, atol=2e-5)
+    np.testing.assert_allclose(_integrate(T0, acts, 0.05), T2, atol=2e-5)
+    # the automatic duration keeps the speed limit of the default expert config (smooth-step peaks at 1.5x
+    # the mean speed); the explicit 1 s segment is faster on purpose
+    assert np.linalg.norm(acts[:n1, :3], axis=1).max() <= 0.15 * 1.01 + 1e-6
+    assert np.linalg.norm(acts[n1:, :3], axis=1).max() > 0.15
+
+
+def test_expert_rejects_wrong_object():
+    info = sim.object_info("camera")
+    with pytest.raises(ValueError, match="task"):
+        expert_actions("mug", info, 0.025, np.eye(4), np.eye(4), 0.05)
+    with pytest.raises(ValueError, match="task"):
+        expert_actions("fly", info, 0.025, np.eye(4), np.eye(4), 0.05)
+
+
+@pytest.fixture(scope="module")
+def mug_reach():
+    scene = sim.make_scene("mug", gripper=SMALL_CAM)
+    demo, check = record_demo(scene, "reach", LIVE)
+    return scene, demo, check
+
+
+def test_reach_aligns_to_mm_and_deg(mug_reach):
+    scene, demo, check = mug_reach
+    assert check.success and check.pos_err_mm < 2.0
+    poses = sim.sample_live_poses(jax.random.PRNGKey(3), 2, "mug")
+    r = align_and_repeat(scene, demo, poses, "reach", LIVE)
+    assert not r.refused.any()
+    # 4 mm cells and a 128 x 72 camera: still well under the thesis' errors
+    assert r.pos_err_mm.max() < 3.0, r.pos_err_mm
+    assert r.yaw_err_deg.max() < 1.5, r.yaw_err_deg
+    true_yaw = np.degrees(np.asarray(poses)[:, 2])
+    np.testing.assert_allclose(r.dyaw_deg, true_yaw, atol=1.5)
+
+
+def test_refuses_object_outside_workspace(mug_reach):
+    scene, demo, _ = mug_reach
+    poses = np.array([[0.0, 0.0, 0.3], [0.27, 0.0, 0.2]], np.float32)  # second one sticks out of the map
+    r = align_and_repeat(scene, demo, poses, "reach", LIVE)
+    assert not r.refused[0] and r.refused[1]
+    assert not r.success[1]
+
+
+def test_button_one_shot_succeeds():
+    scene = sim.make_scene("button", gripper=SMALL_CAM)
+    demo, check = record_demo(scene, "button", LIVE)
+    assert check.success
+    poses = sim.sample_live_poses(jax.random.PRNGKey(1), 2, "button")
+    r = align_and_repeat(scene, demo, poses, "button", LIVE)
+    assert r.success.all(), (r.success, r.align_pos_err_mm, r.align_yaw_err_deg)
+    # a replay from an unaligned start (the demo's own start pose) misses the shifted button
+    from arj.imitation.live import _check_outcome
+
+    data = sim.live_data(scene, poses)
+    ok, _, _ = _check_outcome(scene, "button", data, np.repeat(demo.X_demo_start[None], 2, 0), demo.actions, LIVE)
+    assert not ok.any()
+
+
+def test_reach_study_results_layout(tmp_path):
+    from arj.experiments import reach
+
+    cfg = load_config(reach.ReachConfig, None, ["objects=['mug']", "scenes=2", "baselines=[]", "camera.width=128",
+                                                 "camera.height=72", "live.pixel_size=0.004"])
+    res = reach.run(cfg, tmp_path, progress=False)
+    saved = json.loads((tmp_path / "results.json").read_text())
+    o = saved["objects"]["mug"]
+    for k in ("pos_err_mm_mean", "pos_err_mm_std", "yaw_err_deg_mean", "yaw_err_deg_std", "refused", "scenes"):
+        assert k in o
+    assert o["scenes"] == 2 and len(o["per_scene"]) == 2
+    assert o["pos_err_mm_mean"] < 3.0
+    assert (tmp_path / "demo_mug.npz").exists() and (tmp_path / "table_5_1.txt").exists()
+    assert res["objects"]["mug"]["refused"] == o["refused"]
