@@ -30,7 +30,7 @@ def pyplot_or_none():
         import matplotlib.pyplot as plt
     except ImportError:
         if not _warned:
-            print("arj: matplotlib is not installed; figures are skipped (pip install 'arj[plot]')", file=sys.stderr)
+            print("arj: matplotlib is not installed, figures skipped (pip install 'arj[plot]')", file=sys.stderr)
             _warned = True
         return None
     return plt
