@@ -174,8 +174,8 @@ def _cmd_demo(args) -> int:
     out = args.out or default_out_dir("demo")
     results, out = run_study(DEMO_STUDY, cfg_file if cfg_file.is_file() else None, args.overrides, out,
                              progress=not args.quiet)
-    if isinstance(results, dict) and isinstance(results.get("table"), str):
-        print(results["table"])                           # the align-and-repeat studies' table
+    if args.quiet and isinstance(results, dict) and isinstance(results.get("table"), str):
+        print(results["table"])  # the align-and-repeat studies print their table themselves unless quiet
     table = results.get("summary", {}).get("mean_over_seeds") if isinstance(results, dict) else None
     if table:
         print(_format_headline(table))
