@@ -23,7 +23,6 @@ The default config is small (CPU, minutes); ``configs/ringpeg_thesis.toml`` is t
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import math
 import sys
@@ -544,28 +543,21 @@ def _figures(plt, config, data, preds, labels, metrics, out: Path) -> list[str]:
 
 # ----------------------------------------------------------------------------------------------- CLI
 
+def _summary_lines(res: dict) -> list[str]:
+    lines = []
+    for name, v in res["summary"]["per_method"].items():
+        lines.append(f"{LABELS[name]:>10}: ID MAE x {v['id_mae']['x']:.2f} cm y {v['id_mae']['y']:.2f} cm yaw "
+                     f"{v['id_mae']['yaw']:.2f} deg | ID R {v['id_pearson_r_mean']:.2f} | OOD AUROC "
+                     f"{v['ood_auroc_mean']:.3f} | std change {v['std_change_pct_mean']:+.0f} %")
+    return lines
+
+
 def main(argv=None) -> int:
     """``python -m arj.experiments.ringpeg [--config FILE] [--out DIR] [key=value ...]``."""
-    ap = argparse.ArgumentParser(prog="python -m arj.experiments.ringpeg", description=__doc__.split("\n")[0])
-    ap.add_argument("--config", default=None, help="TOML config (default: built-in small defaults)")
-    ap.add_argument("--out", default="results/ringpeg", help="output folder (default results/ringpeg)")
-    ap.add_argument("--quiet", action="store_true", help="no progress line")
-    ap.add_argument("overrides", nargs="*", help="dotted key=value overrides, e.g. data.n_train=500")
-    args = ap.parse_args(argv)
-    try:
-        config = cfglib.load_config(RingpegConfig, args.config, args.overrides)
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    from arj.jaxcache import enable_compilation_cache
-    enable_compilation_cache()
-    res = run(config, args.out, progress=not args.quiet)
-    for name, v in res["summary"]["per_method"].items():
-        print(f"{LABELS[name]:>10}: ID MAE x {v['id_mae']['x']:.2f} cm y {v['id_mae']['y']:.2f} cm yaw "
-              f"{v['id_mae']['yaw']:.2f} deg | ID R {v['id_pearson_r_mean']:.2f} | OOD AUROC "
-              f"{v['ood_auroc_mean']:.3f} | std change {v['std_change_pct_mean']:+.0f} %")
-    print(f"wrote {Path(args.out) / 'results.json'}")
-    return 0
+    from arj.experiments._main import study_main
+
+    return study_main(argv, study="ringpeg", config_cls=RingpegConfig, run=run, summarize=_summary_lines,
+                      default_out="results/ringpeg", help_overrides="data.n_train=500")
 
 
 if __name__ == "__main__":

@@ -19,7 +19,6 @@ Entry points:
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import math
 import sys
@@ -561,29 +560,21 @@ SWEEP_ADAPTER = _SweepAdapter()   # found by arj.sweep as ``arj.experiments.uq1d
 
 # ----------------------------------------------------------------------------------------------- CLI
 
-def main(argv=None) -> int:
-    """``python -m arj.experiments.uq1d [--config FILE] [--out DIR] [key=value ...]``."""
-    ap = argparse.ArgumentParser(prog="python -m arj.experiments.uq1d", description=__doc__.split("\n")[0])
-    ap.add_argument("--config", default=None, help="TOML config (default: built-in defaults)")
-    ap.add_argument("--out", default="results/uq1d", help="output folder (default results/uq1d)")
-    ap.add_argument("--quiet", action="store_true", help="no progress line")
-    ap.add_argument("overrides", nargs="*", help="dotted key=value overrides, e.g. seeds=2 train.epochs=10")
-    args = ap.parse_args(argv)
-    try:
-        config = cfglib.load_config(Uq1dConfig, args.config, args.overrides)
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    from arj.jaxcache import enable_compilation_cache
-    enable_compilation_cache()
-    res = run(config, args.out, progress=not args.quiet)
+def _summary_lines(res: dict) -> list[str]:
+    lines = []
     for size, row in res["summary"]["mean_over_seeds"].items():
         for name, v in row.items():
-            print(f"N={size:>5} {LABELS[name]:>10}: R2 id {v['fit_id.r2']:.3f} ood {v['fit_ood.r2']:.3f}  "
-                  f"OOD AUROC {v['ood_auroc']:.3f}  NLL {v['all.nll']:.2f}  miscal {v['all.miscal_area']:.3f}")
-    print(f"wrote {Path(args.out) / 'results.json'}")
-    return 0
+            lines.append(f"N={size:>5} {LABELS[name]:>10}: R2 id {v['fit_id.r2']:.3f} ood {v['fit_ood.r2']:.3f}  "
+                         f"OOD AUROC {v['ood_auroc']:.3f}  NLL {v['all.nll']:.2f}  miscal {v['all.miscal_area']:.3f}")
+    return lines
 
+
+def main(argv=None) -> int:
+    """``python -m arj.experiments.uq1d [--config FILE] [--out DIR] [key=value ...]``."""
+    from arj.experiments._main import study_main
+
+    return study_main(argv, study="uq1d", config_cls=Uq1dConfig, run=run, summarize=_summary_lines,
+                      default_out="results/uq1d", help_overrides="seeds=2 train.epochs=10")
 
 
 if __name__ == "__main__":
