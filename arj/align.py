@@ -529,7 +529,24 @@ def _coarse(bank: DemoBank, live_p):
 CONFIDENCE_FLOOR = 0.005  # score gap below which a shape counts as symmetric whatever its demo says
 
 
-def _confidence(bank: DemoBank, s_best, s_other):
+def _coarse_confidence(bank: DemoBank, scores):
+    """Score-curve confidence ``(S1 - S2) / max(S1 - median, 0.05 S1)`` of the coarse stage (S2: best score at
+    least ``separation_deg`` from the best), and the coarse gap S1 - S2."""
+    k1 = jnp.argmax(scores)
+    far = jnp.abs(_wrap_deg(bank.angles_deg - bank.angles_deg[k1])) >= bank.separation_deg
+    s1 = scores[k1]
+    s2 = jnp.where(jnp.any(far), jnp.max(jnp.where(far, scores, -jnp.inf)), jnp.min(scores))
+    den = jnp.maximum(jnp.maximum(s1 - jnp.median(scores), 0.05 * s1), _EPS)
+    return jnp.clip((s1 - s2) / den, 0.0, 1.0), s1 - s2
+
+
+def _confidence(bank: DemoBank, s_best, s_other, collapsed, scores):
+    """See ``_confidence_refined``; when the refined runner-up converged onto the winner (``collapsed``: no
+    rival pose at full resolution), the coarse score-curve confidence is used instead."""
+    return jnp.where(collapsed, _coarse_confidence(bank, scores)[0], _confidence_refined(bank, s_best, s_other))
+
+
+def _confidence_refined(bank: DemoBank, s_best, s_other):
     """``(S1 - S2) / max(G, CONFIDENCE_FLOOR, 2 (1 - S1))`` clipped to [0, 1]: S1 the refined score of the
     chosen pose, S2 that of the refined runner-up (best angle >= ``separation_deg`` away), G the same gap of the
     demo matched against itself (``bank.self_gap``). So 1 means "as decisive as the demo's own shape allows"
@@ -588,7 +605,7 @@ def _refine(bank: DemoBank, live_p, start):
 
 def _estimate_padded(bank: DemoBank, live_p):
     """Core on a padded square live crop [n, n] (finite). Returns (theta rad, tx, ty full cells about the
-    padded centre, score, runner-up score, scores).
+    padded centre, score, runner-up score, collapsed (runner-up refined onto the winner), scores).
 
     Both the best coarse angle and the runner-up (best at >= ``separation_deg`` from it) are refined at full
     resolution; the better refined pose wins, and ``_confidence`` compares the two refined scores, so fine
@@ -597,14 +614,16 @@ def _estimate_padded(bank: DemoBank, live_p):
     refined = jax.vmap(lambda s0: _refine(bank, live_p, s0))(starts)           # [2, 4]
     best = jnp.where(refined[1, 3] > refined[0, 3], 1, 0)
     theta, tx, ty, score = refined[best, 0], refined[best, 1], refined[best, 2], refined[best, 3]
-    return theta, tx, ty, score, refined[1 - best, 3], scores
+    # the runner-up's refinement may slide into the winner's basin: then there is no rival pose
+    collapsed = jnp.abs(_wrap_deg(jnp.rad2deg(refined[1, 0] - refined[0, 0]))) < 0.5 * bank.separation_deg
+    return theta, tx, ty, score, refined[1 - best, 3], collapsed, scores
 
 
 @jax.jit
 def _self_gap(bank, demo_p):
     """Refined best minus refined runner-up score of the demo matched against itself (>= 0)."""
-    _, _, _, s_best, s_other, _ = _estimate_padded(bank, demo_p)
-    return jnp.maximum(s_best - s_other, 0.0)
+    _, _, _, s_best, s_other, collapsed, scores = _estimate_padded(bank, demo_p)
+    return jnp.where(collapsed, _coarse_confidence(bank, scores)[1], jnp.maximum(s_best - s_other, 0.0))
 
 
 def _sanitize(x, threshold):
@@ -638,8 +657,8 @@ def _estimate_yaw_jit(bank, live):
     live, valid = _sanitize(live, bank.threshold)
     n = bank.demo_full.shape[0]
     live_p, (ox, oy) = _pad_square(live, n)
-    theta, tx, ty, score, s_other, scores = _estimate_padded(bank, live_p)
-    conf = _confidence(bank, score, s_other)
+    theta, tx, ty, score, s_other, collapsed, scores = _estimate_padded(bank, live_p)
+    conf = _confidence(bank, score, s_other, collapsed, scores)
     # shift about the ORIGINAL crop centre: t = t' + (I - R) d, d = c' - o - c
     H, W = bank.crop_shape
     dx_, dy_ = (n - 1) / 2.0 - ox - (W - 1) / 2.0, (n - 1) / 2.0 - oy - (H - 1) / 2.0
@@ -759,8 +778,8 @@ def _align_core(abank: AlignBank, h_live) -> Alignment:
     h, valid = _sanitize(h_live, bank.threshold)
     r0, c0 = _window_start(h, window, bank.threshold)
     crop = _window(h, r0, c0, window)
-    theta, tx, ty, score, s_other, scores = _estimate_padded(bank, crop)
-    conf = _confidence(bank, score, s_other)
+    theta, tx, ty, score, s_other, collapsed, scores = _estimate_padded(bank, crop)
+    conf = _confidence(bank, score, s_other, collapsed, scores)
     c_live = _window_center(spec, r0, c0, window)
     c_demo = abank.demo_center
     cs, sn = jnp.cos(theta), jnp.sin(theta)
