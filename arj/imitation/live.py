@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from arj.align import AlignBank, align_batch, make_align_bank
-from arj.geometry import HeightmapSpec, Heightmap, empty_heightmap, fuse_heightmap, invert, object_area, object_mask, se3_log
+from arj.geometry import HeightmapSpec, empty_heightmap, fuse_heightmap, invert, object_area, object_mask, se3_log
 from arj.imitation.demo import Demo, make_demo
 from arj.imitation.experts import ExpertConfig, expert_actions
 from arj import sim
