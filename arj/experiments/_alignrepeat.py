@@ -15,7 +15,7 @@ from arj.imitation.demo import save_demo
 from arj.imitation.live import LiveConfig, LiveResult, align_and_repeat, record_demo
 from arj.progress import Progress
 
-__all__ = ["pyplot_or_none", "run_object", "scene_records", "plot_alignment"]
+__all__ = ["pyplot_or_none", "run_object", "scene_records", "plot_alignment", "write_outputs"]
 
 _warned = False
 
@@ -53,7 +53,7 @@ def run_object(object_name: str, task: str, n_scenes: int, key, cfg: LiveConfig,
         bar.update(1, postfix=object_name)
     timing = {"demo_s": t1 - t0, "live_s": t2 - t1, "align_ms_per_scene": result.align_ms_per_scene,
               "demo_check": check._asdict(), "v_demo": int(demo.v_demo), "actions": int(demo.actions.shape[0])}
-    return result, {"timing": timing, "demo": demo}
+    return result, {"timing": timing, "demo": demo, "scene": scene}
 
 
 def scene_records(r: LiveResult) -> list[dict]:
@@ -113,3 +113,16 @@ def split_keys(seed: int, names) -> dict:
     """One PRNG key per name, from ``seed`` (the same names and seed give the same scenes in every study)."""
     keys = jax.random.split(jax.random.PRNGKey(seed), len(names))
     return dict(zip(names, keys))
+
+
+def write_outputs(out: Path | None, table_file: str, table: str, results: dict, progress: bool) -> dict:
+    """Write ``OUT/<table_file>`` and ``OUT/results.json`` (atomically, when ``out`` is given), print the table
+    when ``progress``; returns ``results``."""
+    from arj.io import atomic_write_json, atomic_write_text
+
+    if out is not None:
+        atomic_write_text(out / table_file, table + "\n")
+        atomic_write_json(out / "results.json", results)
+    if progress:
+        print(table)
+    return results

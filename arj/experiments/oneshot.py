@@ -28,9 +28,8 @@ from arj import sim
 from arj.baselines.c2f import C2FSettings
 from arj.baselines.study import ONESHOT_ROWS, oneshot_rows
 from arj.config import field, save_config, to_dict
-from arj.experiments._alignrepeat import plot_alignment, run_object, scene_records, split_keys
+from arj.experiments._alignrepeat import plot_alignment, run_object, scene_records, split_keys, write_outputs
 from arj.experiments.reach import CameraSettings, LiveSettings
-from arj.io import atomic_write_json, atomic_write_text
 from arj.progress import Progress
 
 __all__ = ["OneshotConfig", "run", "THESIS_OURS", "THESIS_BASELINES", "ROW_LABELS", "format_table"]
@@ -107,18 +106,13 @@ def run(config: OneshotConfig, out_dir: str | Path | None = None, progress: bool
                 plot_alignment(out / f"alignment_{name}.png", name, extra["demo"], r, 0)
             if config.baselines:
                 # the same live poses, demo and success checks as the "Ours" row above
-                scene = sim.make_scene(name, gripper=config.camera.gripper())
+                scene = extra["scene"]
                 per_task[name]["baselines"] = oneshot_rows(scene, extra["demo"], r.poses, config.baselines,
                                                            config.c2f, live, out, progress)
     table = format_table(per_task)
     results = {"study": "oneshot", "table": table, "tasks": per_task, "thesis_ours": THESIS_OURS,
                "thesis_baselines": {r: THESIS_BASELINES[r] for r in config.baselines}, "config": to_dict(config)}
-    if out is not None:
-        atomic_write_text(out / "table_5_2.txt", table + "\n")
-        atomic_write_json(out / "results.json", results)
-    if progress:
-        print(table)
-    return results
+    return write_outputs(out, "table_5_2.txt", table, results, progress)
 
 
 if __name__ == "__main__":  # python -m arj.experiments.oneshot [key=value ...]
