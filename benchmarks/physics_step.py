@@ -4,8 +4,8 @@ One env-step = one control period (0.05 s = 10 physics substeps of 5 ms) of ``ar
 velocity action is integrated into joint targets, which ramp over the substeps, each an ``mjx.step``.
 The baseline runs ``mujoco.mj_step`` 10 times per env-step in a Python loop over the same model (ctrl set
 once per env-step), env after env, in the same process; its env-steps/s is the same at every batch size.
-Batches are vmapped in chunks of at most ``arj.sim.physics.MAX_VMAP`` = 128 scenes (``lax.map`` over
-chunks): on this 2-core CPU XLA hung executing a single 255- or 256-wide vmapped step. Times are medians
+Batches are vmapped in chunks of at most ``arj.sim.physics.max_vmap()`` scenes (``lax.map`` over chunks): 128
+on CPU, where XLA hung executing a single 255- or 256-wide vmapped step on the 2-core machine; 8192 on a GPU. Times are medians
 over ``--repeats`` calls of a ``--horizon``-step rollout, after compilation (reported
 separately as ``compile_s``: the first call's wall time minus one steady call; with the persistent
 compilation cache warm this is the cache load time). Prints one JSON object last.
@@ -109,7 +109,7 @@ def main(argv=None):
         "benchmark": "physics_step", "scene": "mug", "device": jax.devices()[0].platform,
         "control_dt_s": scene.info.gripper.config.control_dt, "substeps": scene.info.gripper.config.n_substeps,
         "nq": int(scene.mj_model.nq), "ngeom": int(scene.mj_model.ngeom), "scene_build_s": build_s,
-        "c_env_steps_per_s": c["env_steps_per_s"], "max_vmap_chunk": sim.physics.MAX_VMAP, "cases": cases,
+        "c_env_steps_per_s": c["env_steps_per_s"], "max_vmap_chunk": sim.physics.max_vmap(), "cases": cases,
         "load_avg_1min_before": load0, "load_avg_1min_after": _load(),
     }
     print(json.dumps(result))

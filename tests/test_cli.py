@@ -114,13 +114,18 @@ def test_run_writes_config_results_figures_and_log(tmp_path, capsys):
 def test_demo_runs_its_study_and_skips_figures_without_matplotlib(tmp_path, capsys, monkeypatch):
     monkeypatch.setitem(sys.modules, "matplotlib", None)       # `import matplotlib` now raises ImportError
     out = tmp_path / "demo"
-    demo_small = ["scenes=1", "camera.width=128", "camera.height=72", "live.pixel_size=0.004"]
+    demo_small = ["scenes=1", "camera.width=128", "camera.height=72", "live.pixel_size=0.004",
+                  "guided.renderer.pixel_size=0.02", "guided.renderer.pairs=64", "guided.renderer.steps=10",
+                  "guided.renderer.eval_every=5", "guided.explore.steps=30"]
     assert cli.main(["demo", "--out", str(out), "--quiet", *demo_small]) == 0
     cap = capsys.readouterr()
     warnings = [ln for ln in cap.err.splitlines() if "matplotlib" in ln]
     assert len(warnings) == 1 and "figures skipped" in warnings[0]
     assert (out / "results.json").exists() and (out / "config.toml").exists() and not list(out.glob("*.png"))
     assert (out / "demo_mug.npz").exists()                               # the recorded demonstration
+    assert (out / "renderer_mug.npz").exists()                           # the demo explores with the guided walk
+    saved = json.loads((out / "results.json").read_text())["objects"]["mug"]
+    assert saved["explorer"] == "guided" and saved["renderer"]["n_train"] > 0
     assert "Ours (arj)" in cap.out and "mug" in cap.out                  # the printed table
     # `arj demo` runs whatever DEMO_STUDY names
     monkeypatch.setitem(cli.STUDIES, "ghost", ("arj.experiments.ghost", "GhostConfig"))

@@ -74,6 +74,26 @@ def test_refuses_object_outside_workspace(mug_reach):
     assert not r.success[1]
 
 
+def test_guided_explorer_drives_align_and_repeat(mug_reach):
+    """The renderer-guided walk as the live phase's explorer: it stops once V(h_live) reaches the demo's (within
+    area_tolerance), after fewer frames than its budget, and the alignment is as good as after the scan."""
+    from arj.explore import ExploreConfig, RendererConfig, fit_renderer, guided_explorer
+
+    scene, demo, _ = mug_reach
+    renderer, _, _, _ = fit_renderer(demo.h_demo, demo.seen, 5, jax.random.PRNGKey(0), 64,
+                                     RendererConfig(widths=(8, 8), groups=4, steps=10, batch_size=8, eval_every=5),
+                                     progress=False)
+    # 4 mm cells: one-sided live views see ~94-96 % of the scanned demo's object cells, so stop at 90 % here
+    explorer = guided_explorer(renderer, ExploreConfig(steps=30, step_size=0.02, area_tolerance=0.1))
+    poses = np.array([[0.15, -0.12, 0.4], [-0.1, 0.1, -0.3]], np.float32)
+    r = align_and_repeat(scene, demo, poses, "reach", LIVE, explorer=explorer)
+    assert not r.refused.any()
+    assert (r.frames_used < 31).all() and (r.v_live >= 0.9 * demo.v_demo).all(), (r.frames_used, r.v_live)
+    assert r.pos_err_mm.max() < 3.0 and r.yaw_err_deg.max() < 1.5, (r.pos_err_mm, r.yaw_err_deg)
+    with pytest.raises(ValueError, match="explore_poses"):
+        align_and_repeat(scene, demo, poses, "reach", LIVE, explore_poses=np.eye(4)[None], explorer=explorer)
+
+
 def test_button_one_shot_succeeds():
     scene = sim.make_scene("button", gripper=SMALL_CAM)
     demo, check = record_demo(scene, "button", LIVE)

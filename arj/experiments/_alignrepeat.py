@@ -15,8 +15,9 @@ from arj.imitation.demo import save_demo
 from arj.imitation.live import LiveConfig, LiveResult, align_and_repeat, record_demo
 from arj.progress import Progress
 
-__all__ = ["pyplot_or_none", "run_object", "scene_records", "plot_alignment", "write_outputs"]
+__all__ = ["EXPLORERS", "pyplot_or_none", "run_object", "scene_records", "plot_alignment", "write_outputs"]
 
+EXPLORERS = ("scan", "guided")  # live.explorer: the scripted scan, or the renderer-guided walk
 _warned = False
 
 
@@ -37,22 +38,35 @@ def pyplot_or_none():
 
 
 def run_object(object_name: str, task: str, n_scenes: int, key, cfg: LiveConfig, gripper: sim.GripperConfig,
-               yaw_range_deg, out_dir: Path | None, bar: Progress | None = None) -> tuple[LiveResult, dict]:
+               yaw_range_deg, out_dir: Path | None, bar: Progress | None = None, guided=None
+               ) -> tuple[LiveResult, dict]:
     """Build the scene, record the demo (saved as ``OUT/demo_<object>.npz``), draw the live poses and run
-    ``align_and_repeat`` on all of them in one batch. Returns ``(result, timing)``."""
+    ``align_and_repeat`` on all of them in one batch. ``guided``: None (explore with the scripted scan) or the
+    study's ``GuidedSettings`` (train the renderer on the demo map, saved as ``OUT/renderer_<object>.npz``, and
+    explore with the guided walk). Returns ``(result, extra)``: ``extra["timing"]`` (JSON-ready, with the
+    renderer's training record under ``"renderer"`` when guided), ``extra["demo"]``, ``extra["scene"]``."""
     t0 = time.perf_counter()
     scene = sim.make_scene(object_name, gripper=gripper)
     demo, check = record_demo(scene, task, cfg)
     if out_dir is not None:
         save_demo(Path(out_dir) / f"demo_{object_name}.npz", demo)
+    explorer, renderer_info = None, None
+    if guided is not None:
+        from arj.experiments._guided import guided_explorer_for
+
+        ckpt = None if out_dir is None else Path(out_dir) / f"renderer_{object_name}.npz"
+        explorer, renderer_info = guided_explorer_for(demo, guided, cfg.area_tolerance, ckpt, progress=bar is not None
+                                                      and bar.enabled)
     t1 = time.perf_counter()
     poses = sim.sample_live_poses(key, n_scenes, object_name, yaw_range_deg=yaw_range_deg)
-    result = align_and_repeat(scene, demo, poses, task, cfg)
+    result = align_and_repeat(scene, demo, poses, task, cfg, explorer=explorer)
     t2 = time.perf_counter()
     if bar is not None:
         bar.update(1, postfix=object_name)
     timing = {"demo_s": t1 - t0, "live_s": t2 - t1, "align_ms_per_scene": result.align_ms_per_scene,
               "demo_check": check._asdict(), "v_demo": int(demo.v_demo), "actions": int(demo.actions.shape[0])}
+    if renderer_info is not None:
+        timing["renderer"] = renderer_info
     return result, {"timing": timing, "demo": demo, "scene": scene}
 
 

@@ -33,8 +33,8 @@ import numpy as np
 from arj import sim
 from arj.config import field, save_config, to_dict
 from arj.experiments._alignrepeat import pyplot_or_none
-from arj.explore import (DatasetConfig, ExploreConfig, RendererConfig, explore, fit_renderer, load_renderer,
-                         predict, coarsen)
+from arj.experiments._guided import DatasetSettings, ExploreSettings, RendererSettings, renderer_for_demo
+from arj.explore import explore, predict
 from arj.geometry import HeightmapSpec, object_area
 from arj.io import atomic_write_json, atomic_write_text
 from arj.progress import Progress
@@ -52,67 +52,6 @@ class CameraSettings:
 
     width: int = field(160, ge=16)
     height: int = field(90, ge=16)
-
-
-@dataclasses.dataclass(frozen=True)
-class DatasetSettings:
-    """Pair generation (``arj.explore.DatasetConfig``; sizes are fractions of the map side)."""
-
-    yaw_range_deg: tuple[float, float] = (-45.0, 45.0)
-    n_views: tuple[int, int] = (1, 3)
-    view_size: tuple[float, float] = (0.15, 0.55)
-    n_covers: tuple[int, int] = (0, 3)
-    cover_size: tuple[float, float] = (0.05, 0.25)
-    hole_fraction: float = field(0.03, ge=0.0, lt=1.0)
-
-    def to_config(self) -> DatasetConfig:
-        return DatasetConfig(yaw_range_deg=tuple(self.yaw_range_deg), n_views=tuple(self.n_views),
-                             view_size=tuple(self.view_size), n_covers=tuple(self.n_covers),
-                             cover_size=tuple(self.cover_size), hole_fraction=float(self.hole_fraction)).check()
-
-
-@dataclasses.dataclass(frozen=True)
-class RendererSettings:
-    """The renderer: grid (``pixel_size``, an integer multiple of the live grid's), data and training."""
-
-    pixel_size: float = field(0.02, gt=0.0, help="renderer cell (m); 0.01 = 100 x 100 on a GPU")
-    pairs: int = field(2000, ge=2, help="training pairs (thesis: 10,000)")
-    widths: tuple[int, ...] = field((8, 16, 32, 32), ge=1)
-    steps: int = field(600, ge=1)
-    batch_size: int = field(16, ge=1)
-    lr: float = field(2e-3, gt=0.0)
-    unseen_weight: float = field(4.0, gt=0.0)
-    val_fraction: float = field(0.1, gt=0.0, lt=1.0)
-    eval_every: int = field(100, ge=1)
-    target_val_loss: float = field(0.0, ge=0.0, help="stop training at this validation loss (0 = all steps)")
-    checkpoint: str = field("", help="reuse this renderer checkpoint instead of training ('' = train)")
-    seed: int = field(1, ge=0)
-
-    def to_config(self) -> RendererConfig:
-        groups = min(8, min(int(w) for w in self.widths))
-        return RendererConfig(widths=tuple(int(w) for w in self.widths), groups=groups, steps=int(self.steps),
-                              batch_size=int(self.batch_size), lr=float(self.lr),
-                              unseen_weight=float(self.unseen_weight), val_fraction=float(self.val_fraction),
-                              eval_every=int(self.eval_every), target_val_loss=float(self.target_val_loss)).check()
-
-
-@dataclasses.dataclass(frozen=True)
-class ExploreSettings:
-    """The walks (``arj.explore.ExploreConfig``). ``height`` 0 = the scene's default scan height (0.52 m)."""
-
-    steps: int = field(60, ge=1, help="step budget per run")
-    step_size: float = field(0.01, gt=0.0, help="m per step (thesis: 1 cm)")
-    height: float = field(0.0, ge=0.0, help="TCP height (m); 0 = default_scan_height")
-    buffer: int = field(8, ge=1, help="guided: direction estimates averaged")
-    pred_threshold: float = field(0.02, gt=0.0)
-    fallback_weight: float = field(1e-3, ge=0.0)
-    distance_power: float = field(0.0, ge=0.0, help="guided: weights / distance**p (0 = plain centroid)")
-
-    def to_config(self, policy: str) -> ExploreConfig:
-        return ExploreConfig(policy=policy, steps=int(self.steps), step_size=float(self.step_size),
-                             height=None if self.height == 0 else float(self.height), buffer=int(self.buffer),
-                             pred_threshold=float(self.pred_threshold), fallback_weight=float(self.fallback_weight),
-                             distance_power=float(self.distance_power), stop_at_target=False).check()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -185,35 +124,17 @@ def run(config: ExplorationConfig, out_dir: str | Path | None = None, progress: 
     t0 = time.perf_counter()
     scene = sim.make_scene("drawer", gripper=sim.GripperConfig(width=config.camera.width, height=config.camera.height))
     spec = _spec(scene, config.pixel_size)
-    factor = int(round(config.renderer.pixel_size / config.pixel_size))
-    if factor < 1 or abs(factor * config.pixel_size - config.renderer.pixel_size) > 1e-9:
-        raise ValueError(f"renderer.pixel_size={config.renderer.pixel_size!r}: expected an integer multiple of "
-                         f"pixel_size={config.pixel_size!r}")
     frames = sim.scan(scene)
     h_demo = sim.fuse_scan(scene, frames, spec)
     v_demo = int(object_area(h_demo.height))
     timing["demo_s"] = time.perf_counter() - t0
 
-    rcfg = config.renderer.to_config()
-    key = jax.random.PRNGKey(config.renderer.seed)
-    train_info = {}
-    if config.renderer.checkpoint:
-        shape = tuple(coarsen(h_demo.height, h_demo.seen, factor).height.shape)
-        renderer = load_renderer(config.renderer.checkpoint, rcfg, shape)
-        from arj.explore import make_dataset
-        pairs = make_dataset(coarsen(h_demo.height, h_demo.seen, factor).height, key, 8, config.dataset.to_config())
-        train_info = {"checkpoint": str(config.renderer.checkpoint)}
-    else:
-        ckpt = None if out is None else out / "renderer.npz"
-        renderer, log, pairs, dataset_s = fit_renderer(h_demo.height, h_demo.seen, factor, key, config.renderer.pairs,
-                                                       rcfg, config.dataset.to_config(), progress=progress,
-                                                       checkpoint=ckpt)
-        timing["dataset_s"] = dataset_s
-        timing["train_s"] = log.train_s
-        train_info = {"steps": log.steps.tolist(), "val_loss": log.val_loss.tolist(),
-                      "train_loss": [None if np.isnan(x) else float(x) for x in log.train_loss],
-                      "val_loss_initial": float(log.val_loss[0]), "val_loss_final": float(log.val_loss[-1]),
-                      "val_loss_identity": float(log.val_loss_identity), "n_train": log.n_train, "n_val": log.n_val}
+    ckpt = None if out is None or config.renderer.checkpoint else out / "renderer.npz"
+    renderer, train_info, pairs = renderer_for_demo(h_demo.height, h_demo.seen, config.pixel_size, config.renderer,
+                                                    config.dataset, ckpt, progress)
+    for k in ("dataset_s", "train_s"):
+        if k in train_info:
+            timing[k] = train_info.pop(k)
 
     poses = sim.sample_live_poses(jax.random.PRNGKey(config.seed), config.scenes, "drawer",
                                   yaw_range_deg=config.yaw_range_deg)

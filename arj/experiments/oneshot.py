@@ -29,7 +29,8 @@ from arj.baselines.c2f import C2FSettings
 from arj.baselines.study import ONESHOT_ROWS, oneshot_rows
 from arj.config import field, save_config, to_dict
 from arj.experiments._alignrepeat import plot_alignment, run_object, scene_records, split_keys, write_outputs
-from arj.experiments.reach import CameraSettings, LiveSettings
+from arj.experiments._guided import GuidedSettings
+from arj.experiments.reach import CameraSettings, LiveSettings, guided_settings
 from arj.progress import Progress
 
 __all__ = ["OneshotConfig", "run", "THESIS_OURS", "THESIS_BASELINES", "ROW_LABELS", "format_table"]
@@ -53,6 +54,7 @@ class OneshotConfig:
     figures: bool = True
     baselines: tuple[str, ...] = field(ONESHOT_ROWS, choices=ONESHOT_ROWS)
     c2f: C2FSettings = dataclasses.field(default_factory=C2FSettings)
+    guided: GuidedSettings = dataclasses.field(default_factory=GuidedSettings)
 
 
 def format_table(per_task: dict) -> str:
@@ -93,7 +95,7 @@ def run(config: OneshotConfig, out_dir: str | Path | None = None, progress: bool
     with Progress(total=len(config.tasks), desc="oneshot", enabled=progress) as bar:
         for name in config.tasks:
             r, extra = run_object(name, name, config.scenes, keys[name], live, config.camera.gripper(),
-                                  config.yaw_range_deg, out, bar)
+                                  config.yaw_range_deg, out, bar, guided_settings(config))
             acted = ~r.refused
             per_task[name] = {"successes": int(np.sum(r.success)), "failures": int(np.sum(acted & ~r.success)),
                               "refused": int(r.refused.sum()), "scenes": int(r.poses.shape[0]),
@@ -101,6 +103,7 @@ def run(config: OneshotConfig, out_dir: str | Path | None = None, progress: bool
                               "align_yaw_err_deg_mean": float(np.mean(r.align_yaw_err_deg[acted])) if acted.any() else None,
                               "frames_used_mean": float(np.mean(r.frames_used)),
                               "align_ms_per_scene": r.align_ms_per_scene, **extra["timing"],
+                              "explorer": config.live.explorer,
                               "per_scene": scene_records(r)}
             if out is not None and config.figures:
                 plot_alignment(out / f"alignment_{name}.png", name, extra["demo"], r, 0)

@@ -3,7 +3,8 @@
 Per object (mug, camera, kettle, shoe): the demo scene has the object at the workspace centre and the gripper
 facing down 0.5 m above it; the expert moves the gripper to a reference pose defined relative to the object.
 In each of ``scenes`` live scenes (object x, y uniform inside the workspace, yaw uniform in
-``yaw_range_deg``) align-and-repeat explores with the scripted scan, aligns ``h_live`` to ``h_demo``, servos to
+``yaw_range_deg``) align-and-repeat explores (``live.explorer``: the scripted scan by default, or the
+renderer-guided walk with a renderer trained from each demo map, settings in ``guided``), aligns ``h_live`` to ``h_demo``, servos to
 ``T @ X_demo_start`` and replays the recorded velocities with physics. The error is the final TCP pose against
 the TRUE reference pose in the live scene: Euclidean position (mm) and yaw of the finger axis (deg); mean and
 std over the scenes that were not refused.
@@ -28,7 +29,8 @@ from arj.baselines.bc import BCSettings
 from arj.baselines.c2f import C2FSettings
 from arj.baselines.study import REACH_ROWS, reach_rows
 from arj.config import field, save_config, to_dict
-from arj.experiments._alignrepeat import plot_alignment, run_object, scene_records, split_keys, write_outputs
+from arj.experiments._guided import GuidedSettings
+from arj.experiments._alignrepeat import EXPLORERS, plot_alignment, run_object, scene_records, split_keys, write_outputs
 from arj.imitation.live import LiveConfig
 from arj.progress import Progress
 
@@ -62,6 +64,8 @@ class LiveSettings:
     move_steps: int = field(50, ge=1)
     pixel_size: float = field(0.002, gt=0.0, le=0.02)
     map_margin: float = field(0.03, ge=0.0)
+    explorer: str = field("scan", choices=EXPLORERS, help="scan: the scripted scan; guided: the renderer-guided "
+                                                          "walk (settings in [guided])")
 
     def to_live(self) -> LiveConfig:
         return LiveConfig(area_tolerance=self.area_tolerance, min_confidence=self.min_confidence,
@@ -94,6 +98,12 @@ class ReachConfig:
     baselines: tuple[str, ...] = field(REACH_ROWS, choices=REACH_ROWS)
     bc: BCSettings = dataclasses.field(default_factory=BCSettings)
     c2f: C2FSettings = dataclasses.field(default_factory=C2FSettings)
+    guided: GuidedSettings = dataclasses.field(default_factory=GuidedSettings)
+
+
+def guided_settings(config) -> GuidedSettings | None:
+    """``config.guided`` when the study explores with the guided walk (``live.explorer = "guided"``), else None."""
+    return config.guided if config.live.explorer == "guided" else None
 
 
 def _stats(x: np.ndarray) -> tuple[float, float]:
@@ -159,7 +169,7 @@ def run(config: ReachConfig, out_dir: str | Path | None = None, progress: bool =
     with Progress(total=len(config.objects), desc="reach", enabled=progress) as bar:
         for name in config.objects:
             r, extra = run_object(name, "reach", config.scenes, keys[name], live, config.camera.gripper(),
-                                  config.yaw_range_deg, out, bar)
+                                  config.yaw_range_deg, out, bar, guided_settings(config))
             acted = ~r.refused
             pm, ps = _stats(r.pos_err_mm[acted])
             ym, ys = _stats(r.yaw_err_deg[acted])
@@ -167,6 +177,7 @@ def run(config: ReachConfig, out_dir: str | Path | None = None, progress: bool =
                                 "yaw_err_deg_std": ys, "refused": int(r.refused.sum()), "scenes": int(r.poses.shape[0]),
                                 "frames_used_mean": float(np.mean(r.frames_used)),
                                 "align_ms_per_scene": r.align_ms_per_scene, **extra["timing"],
+                                "explorer": config.live.explorer,
                                 "per_scene": scene_records(r)}
             if out is not None and config.figures:
                 plot_alignment(out / f"alignment_{name}.png", name, extra["demo"], r, 0)

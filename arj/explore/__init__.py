@@ -3,14 +3,15 @@
 * ``dataset``: ``make_dataset(h_demo, key, n)`` -- (partial input, seen mask, label) pairs from the demo map.
 * ``renderer``: the UNet f_theta (``train_renderer``, ``predict``, ``save_renderer`` / ``load_renderer``).
 * ``guidance``: ``guided_step``, the random and scripted walks, the batched loop ``explore`` and
-  ``guided_explore`` (the drop-in for ``arj.imitation.live.explore_scan``).
+  ``guided_explore`` (the drop-in for ``arj.imitation.live.explore_scan``), ``guided_explorer(renderer)`` (the
+  ``explorer`` argument of ``align_and_repeat``).
 """
 from arj.explore.dataset import DatasetConfig, RenderData, make_dataset, make_pair, object_frame
 from arj.explore.renderer import (RENDERER_FORMAT, RENDERER_VERSION, Renderer, RendererConfig, TrainLog, coarse_spec,
                                   coarsen, evaluate, fit_renderer, init_renderer, load_renderer, loss_fn, predict,
                                   save_renderer, train_renderer)
 from arj.explore.guidance import (POLICIES, ExploreConfig, ExploreResult, GuidedState, camera_offset_xy, explore,
-                                  guided_direction, guided_explore, guided_step, random_step, renderer_factor,
+                                  guided_direction, guided_explore, guided_explorer, guided_step, random_step, renderer_factor,
                                   scripted_path)
 
 __all__ = ["DatasetConfig", "RenderData", "make_dataset", "make_pair", "object_frame",
@@ -18,4 +19,4 @@ __all__ = ["DatasetConfig", "RenderData", "make_dataset", "make_pair", "object_f
            "evaluate", "fit_renderer", "init_renderer", "load_renderer", "loss_fn", "predict", "save_renderer",
            "train_renderer",
            "POLICIES", "ExploreConfig", "ExploreResult", "GuidedState", "camera_offset_xy", "explore",
-           "guided_direction", "guided_explore", "guided_step", "random_step", "renderer_factor", "scripted_path"]
+           "guided_direction", "guided_explore", "guided_explorer", "guided_step", "random_step", "renderer_factor", "scripted_path"]

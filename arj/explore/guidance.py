@@ -41,7 +41,7 @@ from arj.sim.scan import SCAN_MAX_DEPTH, default_scan_height, render_views
 from arj.explore.renderer import Renderer, _apply, coarse_spec, coarsen
 
 __all__ = ["POLICIES", "ExploreConfig", "ExploreResult", "GuidedState", "guided_direction", "guided_step",
-           "random_step", "scripted_path", "explore", "guided_explore", "renderer_factor", "camera_offset_xy"]
+           "random_step", "scripted_path", "explore", "guided_explore", "guided_explorer", "renderer_factor", "camera_offset_xy"]
 
 POLICIES = ("guided", "random", "scripted")
 
@@ -401,3 +401,15 @@ def guided_explore(scene, data, demo, renderer: Renderer, cfg: ExploreConfig = E
     cfg = cfg._replace(policy="guided", stop_at_target=True)
     r = explore(scene, data, demo.spec, demo.v_demo, cfg, renderer, threshold=demo.object_threshold)
     return r.h_live, r.frames_used, r.v_trace
+
+
+def guided_explorer(renderer: Renderer, cfg: ExploreConfig = ExploreConfig()):
+    """The explorer callable ``explorer(scene, data, demo) -> (Heightmap [K, ...], frames_used int32[K], v_trace
+    int32[K, steps + 1])`` that ``arj.imitation.live.align_and_repeat(..., explorer=...)`` takes: the guided walk
+    of ``guided_explore`` with ``renderer`` and ``cfg`` (its ``area_tolerance`` is the stop criterion)."""
+    cfg = cfg._replace(policy="guided").check()
+
+    def explorer(scene, data, demo):
+        return guided_explore(scene, data, demo, renderer, cfg)
+
+    return explorer

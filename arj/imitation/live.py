@@ -8,8 +8,8 @@ a check of the expert.
 
 Live phase (thesis 5.1.2, ``align_and_repeat``), batched over K scenes with ``jax.vmap``:
 
-1. **Explore.** The wrist camera follows the explorer's poses (the scripted scan unless a guided explorer
-   is given) and each frame is fused into ``h_live``; exploration stops (later frames are not fused) once
+1. **Explore.** The wrist camera follows the explorer's poses (the scripted scan unless an ``explorer`` such
+   as ``arj.explore.guided_explorer(renderer)`` is given) and each frame is fused into ``h_live``; exploration stops (later frames are not fused) once
    V(h_live) >= (1 - ``area_tolerance``) V(h_demo). The number of frames used is reported.
 2. **Align.** ``arj.align.align_batch`` on the demo bank gives ``T`` with ``p_live = T @ p_demo``.
 3. **Refuse or act.** A scene is *refused* (a reported, counted outcome; nothing is executed) when the
@@ -248,7 +248,7 @@ def _touches_border(h, threshold, cells):
 
 
 def align_and_repeat(scene, demo: Demo, poses, task: str, cfg: LiveConfig = LiveConfig(),
-                     abank: AlignBank | None = None, explore_poses=None) -> LiveResult:
+                     abank: AlignBank | None = None, explore_poses=None, explorer=None) -> LiveResult:
     """The live phase in K scenes at once (see the module docstring).
 
     Args:
@@ -258,14 +258,22 @@ def align_and_repeat(scene, demo: Demo, poses, task: str, cfg: LiveConfig = Live
         by the method.
       task: "reach" or the scene's task.
       abank: a prebuilt ``make_align_bank(demo.h_demo, demo.spec)`` (built here if None).
-      explore_poses: [N, 4, 4] exploration TCP poses (default the scripted scan).
+      explore_poses: [N, 4, 4] exploration TCP poses of the scripted scan (default the scene's scan).
+      explorer: None (the scripted scan, ``explore_scan``) or a callable ``explorer(scene, data, demo)`` with
+        ``explore_scan``'s contract, returning ``(Heightmap [K, rows, cols], frames_used int[K], v_trace
+        int[K, N])`` -- e.g. ``arj.explore.guided_explorer(renderer)``, the renderer-guided walk.
     Returns a ``LiveResult``.
     """
     poses = jnp.asarray(poses, jnp.float32)
     data = sim.live_data(scene, poses)
     if abank is None:
         abank = make_align_bank(demo.h_demo, demo.spec, threshold=demo.object_threshold)
-    hm, used, v_trace = explore_scan(scene, data, demo, explore_poses, cfg)
+    if explorer is None:
+        hm, used, v_trace = explore_scan(scene, data, demo, explore_poses, cfg)
+    else:
+        if explore_poses is not None:
+            raise ValueError("explore_poses and explorer are both given: expected at most one of them")
+        hm, used, v_trace = explorer(scene, data, demo)
     al = align_batch(abank, hm.height)
     jax.block_until_ready(al.T)
     t0 = time.perf_counter()

@@ -15,10 +15,17 @@ import jax.numpy as jnp
 
 from arj.sim import gripper as _gr
 
-__all__ = ["batched_step", "batched_rollout", "batched_move_to_pose", "make_batched_step", "MAX_VMAP"]
+__all__ = ["batched_step", "batched_rollout", "batched_move_to_pose", "make_batched_step", "MAX_VMAP", "max_vmap"]
 
 
-MAX_VMAP = 128  # scenes per vmapped kernel; larger batches run as lax.map over chunks (see _chunked)
+MAX_VMAP = 128  # CPU: scenes per vmapped kernel; larger batches run as lax.map over chunks (see _chunked)
+MAX_VMAP_ACCEL = 8192  # GPU/TPU: one kernel covers this many scenes (the CPU hang was not seen there)
+
+
+def max_vmap() -> int:
+    """Scenes per vmapped kernel on the default backend: ``MAX_VMAP`` (128) on CPU, where XLA hung at
+    K >= 255, else ``MAX_VMAP_ACCEL`` (8192), so that a GPU batch runs as one wide kernel."""
+    return MAX_VMAP if jax.default_backend() == "cpu" else MAX_VMAP_ACCEL
 
 
 def _chunked(fn, chunk, *args):
@@ -43,7 +50,7 @@ def _chunked(fn, chunk, *args):
 
 @partial(jax.jit, static_argnums=0)
 def _bstep(scene, data, actions):
-    return _chunked(lambda d, a: _gr.step(scene, d, a), MAX_VMAP, data, actions)
+    return _chunked(lambda d, a: _gr.step(scene, d, a), max_vmap(), data, actions)
 
 
 def batched_step(scene, data, actions):
@@ -57,7 +64,7 @@ def batched_step(scene, data, actions):
 
 @partial(jax.jit, static_argnums=0)
 def _broll(scene, data, actions):
-    return _chunked(lambda d, a: _gr.rollout(scene, d, a), MAX_VMAP, data, actions)
+    return _chunked(lambda d, a: _gr.rollout(scene, d, a), max_vmap(), data, actions)
 
 
 def batched_rollout(scene, data, actions):
@@ -71,7 +78,7 @@ def batched_rollout(scene, data, actions):
 
 @partial(jax.jit, static_argnums=(0, 4))
 def _bmove(scene, data, T_target, g, n_steps):
-    return _chunked(lambda d, T: _gr.move_to_pose(scene, d, T, g, n_steps), MAX_VMAP, data, T_target)
+    return _chunked(lambda d, T: _gr.move_to_pose(scene, d, T, g, n_steps), max_vmap(), data, T_target)
 
 
 def batched_move_to_pose(scene, data, T_target, g=0.0, n_steps: int = 40):
@@ -83,7 +90,8 @@ def batched_move_to_pose(scene, data, T_target, g=0.0, n_steps: int = 40):
     return _bmove(scene, data, T, jnp.float32(g), int(n_steps))
 
 
-def make_batched_step(scene, chunk: int = MAX_VMAP):
+def make_batched_step(scene, chunk: int | None = None):
     """A jitted ``step(data[K], actions[K, 7]) -> data[K]`` closed over ``scene`` (no input checks), vmapped
-    in chunks of at most ``chunk`` scenes."""
-    return jax.jit(lambda d, a: _chunked(lambda dd, aa: _gr.step(scene, dd, aa), int(chunk), d, a))
+    in chunks of at most ``chunk`` scenes (default ``max_vmap()``)."""
+    chunk = max_vmap() if chunk is None else int(chunk)
+    return jax.jit(lambda d, a: _chunked(lambda dd, aa: _gr.step(scene, dd, aa), chunk, d, a))
