@@ -3,12 +3,11 @@
 # 10-minute budget. Each benchmark's last stdout line (its one JSON object) is appended to
 # $OUT/results.jsonl with the group name; its whole log goes to $OUT/<name>.log.
 #
-#   bash benchmarks/gpu_suite.sh A      # depth render, physics, renderer training
-#   bash benchmarks/gpu_suite.sh B      # pipeline (Table 5.1 row), C2F training
-#   bash benchmarks/gpu_suite.sh C      # ring-on-peg ensemble at the thesis' size, uq_train
+#   bash benchmarks/gpu_suite.sh A      # depth render, renderer training, pipeline row, ring-on-peg ensemble
+#   bash benchmarks/gpu_suite.sh B      # C2F training, physics steps, uq_train
 #
 # MuJoCo wheels may be carried in .whl/ (see README, "GPU benchmarks"); they are installed into /tmp/site.
-# Environment: OUT (default ./results/gpu), BENCH_TIMEOUT (seconds per benchmark, default 280).
+# Environment: OUT (default ./results/gpu), DEADLINE (seconds for the group, default 570).
 set -u
 cd "$(dirname "$0")/.."
 OUT=${OUT:-results/gpu}
@@ -22,15 +21,24 @@ else
 fi
 export ARJ_JAX_CACHE=${ARJ_JAX_CACHE:-/tmp/arj_jax_cache} PYTHONUNBUFFERED=1 ARJ_PROGRESS=0
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
-T=${BENCH_TIMEOUT:-280}
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
 python3 -c "import jax, mujoco; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__)" 2>&1 \
   | grep -v "Failed to import warp" | tee -a "$OUT/gpu.txt"
 
+START=$SECONDS
+DEADLINE=${DEADLINE:-570}   # seconds for the whole group: a benchmark gets min(its timeout, what is left)
+
 bench() {  # bench NAME TIMEOUT ARGS...
   local name=$1 t=$2; shift 2
+  local left=$((DEADLINE - (SECONDS - START) - 5))
+  [ "$left" -lt "$t" ] && t=$left
+  if [ "$t" -lt 30 ]; then
+    echo "== $name: skipped, ${left} s left"
+    echo "{\"suite\":\"$name\",\"rc\":null,\"skipped\":true,\"result\":null}" >>"$OUT/results.jsonl"
+    return
+  fi
   local t0=$SECONDS
-  echo "== $name: $*"
+  echo "== $name (timeout ${t} s): $*"
   timeout "$t" python3 "$@" >"$OUT/$name.log" 2>&1
   local rc=$?
   local line
@@ -41,22 +49,20 @@ bench() {  # bench NAME TIMEOUT ARGS...
     echo "{\"suite\":\"$name\",\"rc\":$rc,\"wall_s\":$((SECONDS - t0)),\"result\":null}" >>"$OUT/results.jsonl"
     tail -15 "$OUT/$name.log"
   fi
-  echo "   rc=$rc in $((SECONDS - t0)) s: ${line:0:600}"
+  echo "   rc=$rc in $((SECONDS - t0)) s: ${line:0:400}"
 }
 
 case "${1:-A}" in
-  A)
-    bench depth_render "$T" benchmarks/depth_render.py --gpu --reps 5 --check 8
-    bench physics_step "$T" benchmarks/physics_step.py --batches 1,256,4096 --repeats 3 --c-steps 200
-    bench renderer_train "$T" benchmarks/renderer_train.py
+  A)  # the issues' GPU targets first
+    bench depth_render 120 benchmarks/depth_render.py --gpu --reps 5 --check 8
+    bench renderer_train 150 benchmarks/renderer_train.py
+    bench pipeline 200 benchmarks/pipeline.py --scenes 25 --repeats 3
+    bench ringpeg_train 200 benchmarks/ringpeg_train.py --thesis-size --repeats 2 --baseline-members 2
     ;;
   B)
-    bench pipeline "$T" benchmarks/pipeline.py --scenes 25 --repeats 3
-    bench c2f_train "$T" benchmarks/c2f_train.py --repeats 3
-    ;;
-  C)
-    bench ringpeg_train "$T" benchmarks/ringpeg_train.py --thesis-size --repeats 2 --baseline-members 2
-    bench uq_train "$T" benchmarks/uq_train.py --repeats 3
+    bench c2f_train 220 benchmarks/c2f_train.py --repeats 2
+    bench physics_step 200 benchmarks/physics_step.py --batches 1,256,4096 --repeats 3 --c-steps 200
+    bench uq_train 150 benchmarks/uq_train.py --repeats 3
     ;;
   *) echo "unknown group ${1}"; exit 2 ;;
 esac
