@@ -116,6 +116,7 @@ def test_reach_study_has_baseline_rows(tmp_path):
 
     cfg = load_config(reach.ReachConfig, None, [
         "objects=['mug']", "scenes=2", "camera.width=128", "camera.height=72", "live.pixel_size=0.004",
+        "live.explorer=scan",
         "figures=false"])
     cfg = dataclasses.replace(cfg, bc=TINY_BC, c2f=TINY_C2F)
     res = reach.run(cfg, tmp_path, progress=False)
@@ -145,6 +146,7 @@ def test_oneshot_study_has_c2f_rows(tmp_path):
 
     cfg = load_config(oneshot.OneshotConfig, None, [
         "tasks=['button']", "scenes=2", "camera.width=128", "camera.height=72", "live.pixel_size=0.004",
+        "live.explorer=scan",
         "figures=false"])
     cfg = dataclasses.replace(cfg, c2f=TINY_C2F)
     oneshot.run(cfg, tmp_path, progress=False)

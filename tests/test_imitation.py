@@ -113,7 +113,8 @@ def test_reach_study_results_layout(tmp_path):
     from arj.experiments import reach
 
     cfg = load_config(reach.ReachConfig, None, ["objects=['mug']", "scenes=2", "baselines=[]", "camera.width=128",
-                                                 "camera.height=72", "live.pixel_size=0.004"])
+                                                 "camera.height=72", "live.pixel_size=0.004",
+                                                 "live.explorer=scan"])
     res = reach.run(cfg, tmp_path, progress=False)
     saved = json.loads((tmp_path / "results.json").read_text())
     o = saved["objects"]["mug"]

@@ -2,7 +2,8 @@
 
 Per task the demo scene has the object at the workspace centre (0.5 m workspace; 1.0 m for the drawer), the
 scripted expert performs the interaction once (recorded as end-effector velocities), and align-and-repeat runs
-in ``scenes`` live scenes. Success criteria, on the simulator state at the end of the replay
+in ``scenes`` live scenes, exploring with ``live.explorer`` (default the renderer-guided walk, renderer trained on
+each demo map; ``scan``: the scripted scan). Success criteria, on the simulator state at the end of the replay
 (``arj.sim.tasks``):
 
 * button: the button's slide depressed more than 8 mm (of 15 mm travel) with the gripper closed;

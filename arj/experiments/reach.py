@@ -3,8 +3,8 @@
 Per object (mug, camera, kettle, shoe): the demo scene has the object at the workspace centre and the gripper
 facing down 0.5 m above it; the expert moves the gripper to a reference pose defined relative to the object.
 In each of ``scenes`` live scenes (object x, y uniform inside the workspace, yaw uniform in
-``yaw_range_deg``) align-and-repeat explores (``live.explorer``: the scripted scan by default, or the
-renderer-guided walk with a renderer trained from each demo map, settings in ``guided``), aligns ``h_live`` to ``h_demo``, servos to
+``yaw_range_deg``) align-and-repeat explores (``live.explorer``: by default the renderer-guided walk, with a
+renderer trained from each demo map, settings in ``guided``; or the scripted scan), aligns ``h_live`` to ``h_demo``, servos to
 ``T @ X_demo_start`` and replays the recorded velocities with physics. The error is the final TCP pose against
 the TRUE reference pose in the live scene: Euclidean position (mm) and yaw of the finger axis (deg); mean and
 std over the scenes that were not refused.
@@ -64,8 +64,8 @@ class LiveSettings:
     move_steps: int = field(50, ge=1)
     pixel_size: float = field(0.002, gt=0.0, le=0.02)
     map_margin: float = field(0.03, ge=0.0)
-    explorer: str = field("scan", choices=EXPLORERS, help="scan: the scripted scan; guided: the renderer-guided "
-                                                          "walk (settings in [guided])")
+    explorer: str = field("guided", choices=EXPLORERS, help="guided: the renderer-guided walk (settings in "
+                                                            "[guided]); scan: the scripted scan")
 
     def to_live(self) -> LiveConfig:
         return LiveConfig(area_tolerance=self.area_tolerance, min_confidence=self.min_confidence,
