@@ -14,7 +14,7 @@ import os
 import sys
 import time
 
-__all__ = ["Progress"]
+__all__ = ["Progress", "status"]
 
 
 class Progress:
@@ -83,3 +83,16 @@ class Progress:
         if self.tty:
             self.stream.write("\n")
             self.stream.flush()
+
+
+def status(desc: str, msg: str, enabled: bool = True, stream=None) -> None:
+    """One status message ``"desc: msg"`` on stderr: redrawn in place on a terminal, one line each otherwise (so
+    logs hold no carriage returns); silenced by ``enabled=False`` or ``ARJ_PROGRESS=0``."""
+    if not enabled or os.environ.get("ARJ_PROGRESS", "1") == "0":
+        return
+    stream = stream or sys.stderr
+    if hasattr(stream, "isatty") and stream.isatty():
+        stream.write(f"\r{desc}: {msg}\x1b[K")
+    else:
+        stream.write(f"{desc}: {msg}\n")
+    stream.flush()

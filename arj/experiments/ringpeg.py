@@ -35,6 +35,7 @@ import numpy as np
 
 from arj import config as cfglib
 from arj import nn, uq
+from arj.progress import status
 from arj.config import field
 from arj.experiments import _ringpeg_data as D
 from arj.io import atomic_write_json
@@ -392,8 +393,7 @@ def _headline(metrics: dict) -> dict:
 # ----------------------------------------------------------------------------------------------- run
 
 def _progress(msg, progress):
-    if progress:
-        print(f"\rringpeg: {msg}\033[K", end="", file=sys.stderr, flush=True)
+    status("ringpeg", msg, progress)
 
 
 def _report_units(a):

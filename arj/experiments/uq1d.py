@@ -32,6 +32,7 @@ import numpy as np
 
 from arj import config as cfglib
 from arj import nn, uq
+from arj.progress import status
 from arj.config import field
 from arj.io import atomic_write_json
 from arj.nn import hashrng
@@ -303,8 +304,7 @@ def aggregate(runs: list[dict]) -> dict:
 # ----------------------------------------------------------------------------------------------- run
 
 def _progress(msg, progress):
-    if progress:
-        print(f"\ruq1d: {msg}\033[K", end="", file=sys.stderr, flush=True)
+    status("uq1d", msg, progress)
 
 
 def train_all(config: Uq1dConfig, progress: bool = False):
