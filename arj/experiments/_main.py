@@ -7,7 +7,20 @@ import sys
 from pathlib import Path
 from typing import Callable
 
-__all__ = ["study_main"]
+__all__ = ["study_main", "prepare_out_dir"]
+
+
+def prepare_out_dir(config, out_dir) -> Path | None:
+    """A study's output folder: None when ``out_dir`` is None, else the folder, created, with the study's
+    ``config.toml`` (``arj.config.save_config``, atomic) written into it first."""
+    from arj.config import save_config
+
+    if out_dir is None:
+        return None
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    save_config(config, out / "config.toml")
+    return out
 
 
 def study_main(argv, *, study: str, config_cls, run: Callable, summarize: Callable[[dict], list[str]],

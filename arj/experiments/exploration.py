@@ -31,7 +31,8 @@ import jax
 import numpy as np
 
 from arj import sim
-from arj.config import field, save_config, to_dict
+from arj.config import field, to_dict
+from arj.experiments._main import prepare_out_dir
 from arj.experiments._alignrepeat import pyplot_or_none
 from arj.experiments._guided import DatasetSettings, ExploreSettings, RendererSettings, renderer_for_demo
 from arj.explore import explore, predict
@@ -116,10 +117,7 @@ def _spec(scene, pixel_size: float) -> HeightmapSpec:
 
 def run(config: ExplorationConfig, out_dir: str | Path | None = None, progress: bool = True) -> dict:
     """Run the Figure 5.4 study; returns (and writes to ``out_dir``) the results dict."""
-    out = Path(out_dir) if out_dir is not None else None
-    if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
-        save_config(config, out / "config.toml")
+    out = prepare_out_dir(config, out_dir)
     timing = {}
     t0 = time.perf_counter()
     scene = sim.make_scene("drawer", gripper=sim.GripperConfig(width=config.camera.width, height=config.camera.height))

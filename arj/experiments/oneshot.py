@@ -28,7 +28,8 @@ import numpy as np
 from arj import sim
 from arj.baselines.c2f import C2FSettings
 from arj.baselines.study import ONESHOT_ROWS, oneshot_rows
-from arj.config import field, save_config, to_dict
+from arj.config import field, to_dict
+from arj.experiments._main import prepare_out_dir
 from arj.experiments._alignrepeat import plot_alignment, run_object, scene_records, split_keys, write_outputs
 from arj.experiments._guided import GuidedSettings
 from arj.experiments.reach import CameraSettings, LiveSettings, guided_settings
@@ -86,10 +87,7 @@ def format_table(per_task: dict) -> str:
 
 def run(config: OneshotConfig, out_dir: str | Path | None = None, progress: bool = True) -> dict:
     """Run the one-shot study; returns (and writes to ``out_dir``) the results dict."""
-    out = Path(out_dir) if out_dir is not None else None
-    if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
-        save_config(config, out / "config.toml")
+    out = prepare_out_dir(config, out_dir)
     keys = split_keys(config.seed, config.tasks)
     live = config.live.to_live()
     per_task = {}

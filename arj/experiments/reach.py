@@ -28,8 +28,9 @@ from arj import sim
 from arj.baselines.bc import BCSettings
 from arj.baselines.c2f import C2FSettings
 from arj.baselines.study import REACH_ROWS, reach_rows
-from arj.config import field, save_config, to_dict
+from arj.config import field, to_dict
 from arj.experiments._guided import GuidedSettings
+from arj.experiments._main import prepare_out_dir
 from arj.experiments._alignrepeat import EXPLORERS, plot_alignment, run_object, scene_records, split_keys, write_outputs
 from arj.imitation.live import LiveConfig
 from arj.progress import Progress
@@ -159,10 +160,7 @@ def format_table(per_object: dict) -> str:
 
 def run(config: ReachConfig, out_dir: str | Path | None = None, progress: bool = True) -> dict:
     """Run the reach study; returns (and writes to ``out_dir``) the results dict."""
-    out = Path(out_dir) if out_dir is not None else None
-    if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
-        save_config(config, out / "config.toml")
+    out = prepare_out_dir(config, out_dir)
     keys = split_keys(config.seed, config.objects)
     live = config.live.to_live()
     per_object = {}

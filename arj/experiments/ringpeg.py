@@ -36,6 +36,7 @@ import numpy as np
 from arj import config as cfglib
 from arj import nn, uq
 from arj.progress import status
+from arj.experiments._main import prepare_out_dir
 from arj.config import field
 from arj.experiments import _ringpeg_data as D
 from arj.io import atomic_write_json
@@ -447,9 +448,7 @@ def run(config: RingpegConfig | None = None, out_dir=None, progress: bool = True
     results["z"] = {s: data.z[s].round(5).tolist() for s in SETS}
     results["summary"] = _headline(results["metrics"])
     if out_dir is not None:
-        out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        cfglib.save_config(config, out / "config.toml")
+        out = prepare_out_dir(config, out_dir)
         results["figures"] = []
         if config.figures:
             from arj.experiments._alignrepeat import pyplot_or_none

@@ -33,6 +33,7 @@ import numpy as np
 from arj import config as cfglib
 from arj import nn, uq
 from arj.progress import status
+from arj.experiments._main import prepare_out_dir
 from arj.config import field
 from arj.io import atomic_write_json
 from arj.nn import hashrng
@@ -363,9 +364,7 @@ def run(config: Uq1dConfig | None = None, out_dir=None, progress: bool = True) -
     results["summary"] = _headline(results, config)
     results["timing"]["total_s"] = time.perf_counter() - t_start
     if out_dir is not None:
-        out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        cfglib.save_config(config, out / "config.toml")
+        out = prepare_out_dir(config, out_dir)
         if config.figures:
             try:
                 import matplotlib  # noqa: F401  (optional: pip install 'arj[plot]')
