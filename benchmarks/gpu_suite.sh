@@ -3,7 +3,7 @@
 # 10-minute budget. Each benchmark's last stdout line (its one JSON object) is appended to
 # $OUT/results.jsonl with the group name; its whole log goes to $OUT/<name>.log.
 #
-#   bash benchmarks/gpu_suite.sh A      # depth render, renderer training, pipeline row, ring-on-peg ensemble
+#   bash benchmarks/gpu_suite.sh A      # depth render, renderer training, pipeline row, ring-on-peg ensemble, C2F
 #   bash benchmarks/gpu_suite.sh B      # C2F training, physics steps, uq_train
 #
 # MuJoCo wheels may be carried in .whl/ (see README, "GPU benchmarks"); they are installed into /tmp/site.
@@ -54,10 +54,11 @@ bench() {  # bench NAME TIMEOUT ARGS...
 
 case "${1:-A}" in
   A)  # the issues' GPU targets first
-    bench depth_render 120 benchmarks/depth_render.py --gpu --reps 5 --check 8
-    bench renderer_train 150 benchmarks/renderer_train.py
-    bench pipeline 200 benchmarks/pipeline.py --scenes 25 --repeats 3
-    bench ringpeg_train 200 benchmarks/ringpeg_train.py --thesis-size --repeats 2 --baseline-members 2
+    bench depth_render 100 benchmarks/depth_render.py --gpu --reps 5 --check 8
+    bench renderer_train 110 benchmarks/renderer_train.py
+    bench pipeline 150 benchmarks/pipeline.py --scenes 25 --repeats 3 --no-loop-baseline
+    bench ringpeg_train 130 benchmarks/ringpeg_train.py --thesis-size --repeats 2 --baseline-members 2
+    bench c2f_train 120 benchmarks/c2f_train.py --repeats 1
     ;;
   B)
     bench c2f_train 220 benchmarks/c2f_train.py --repeats 2
