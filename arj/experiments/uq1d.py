@@ -101,6 +101,13 @@ class DeepEnsembleConfig:
     var_floor: float = field(1e-6, ge=0.0)
 
 
+def _check_loss_head(cfg) -> None:
+    """'mse' goes with no variance head, 'nll' / 'beta_nll' with one; ValueError otherwise."""
+    if (cfg.loss == "mse") != (cfg.head == "none"):
+        raise ValueError(f"loss/head: 'mse' goes with head='none' and 'nll'/'beta_nll' with a variance head, "
+                         f"got loss={cfg.loss!r}, head={cfg.head!r}")
+
+
 @dataclasses.dataclass(frozen=True)
 class McDropoutConfig:
     rate: float = field(0.2, ge=0.0, lt=1.0, help="drop probability after every hidden layer")
@@ -111,9 +118,7 @@ class McDropoutConfig:
     var_floor: float = field(1e-6, ge=0.0)
 
     def __post_init__(self):
-        if (self.loss == "mse") != (self.head == "none"):
-            raise ValueError(f"loss/head: 'mse' goes with head='none' and 'nll'/'beta_nll' with a variance head, "
-                             f"got loss={self.loss!r}, head={self.head!r}")
+        _check_loss_head(self)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -126,9 +131,7 @@ class MimoConfig:
     var_floor: float = field(1e-6, ge=0.0)
 
     def __post_init__(self):
-        if (self.loss == "mse") != (self.head == "none"):
-            raise ValueError(f"loss/head: 'mse' goes with head='none' and 'nll'/'beta_nll' with a variance head, "
-                             f"got loss={self.loss!r}, head={self.head!r}")
+        _check_loss_head(self)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -90,6 +90,24 @@ def _pair(v, name):
     return tuple(int(a) for a in v)
 
 
+def _conv_init(name, kernel, out_channels, init, use_bias, apply_fn):
+    """The ``init_fn`` shared by ``Conv`` and ``ConvTranspose``: ``w`` [kh, kw, C, out] and ``b`` [out] drawn with
+    ``init`` from fans kh * kw * C and kh * kw * out."""
+    w_init, b_init = get_initializer(init), bias_initializer(init)
+
+    def init_fn(key, input_shape):
+        shape = _check_shape(name, input_shape, 4)
+        cin = shape[-1]
+        fan_in, fan_out = kernel[0] * kernel[1] * cin, kernel[0] * kernel[1] * out_channels
+        k1, k2 = hashrng.split(key, 2)
+        params = {"w": w_init(k1, kernel + (cin, out_channels), fan_in, fan_out)}
+        if use_bias:
+            params["b"] = b_init(k2, (out_channels,), fan_in, fan_out)
+        return _out_shape(apply_fn, params, shape), params
+
+    return init_fn
+
+
 def Conv(out_channels: int, kernel=3, strides=1, padding: str = "SAME", init: str = "he_normal",
          use_bias: bool = True) -> Layer:
     """2-D convolution, NHWC: ``[B, H, W, C] -> [B, H', W', out_channels]`` (``padding`` "SAME" or "VALID";
@@ -97,23 +115,12 @@ def Conv(out_channels: int, kernel=3, strides=1, padding: str = "SAME", init: st
     kernel, strides = _pair(kernel, "kernel"), _pair(strides, "strides")
     if padding not in ("SAME", "VALID"):
         raise ValueError(f"padding: expected 'SAME' or 'VALID', got {padding!r}")
-    w_init, b_init = get_initializer(init), bias_initializer(init)
 
     def apply_fn(params, x, **kw):
         y = lax.conv_general_dilated(x, params["w"], strides, padding, dimension_numbers=_DN)
         return y + params["b"] if use_bias else y
 
-    def init_fn(key, input_shape):
-        shape = _check_shape("Conv", input_shape, 4)
-        cin = shape[-1]
-        fan_in, fan_out = kernel[0] * kernel[1] * cin, kernel[0] * kernel[1] * out_channels
-        k1, k2 = hashrng.split(key, 2)
-        params = {"w": w_init(k1, kernel + (cin, out_channels), fan_in, fan_out)}
-        if use_bias:
-            params["b"] = b_init(k2, (out_channels,), fan_in, fan_out)
-        return _out_shape(apply_fn, params, shape), params
-
-    return Layer(init_fn, apply_fn)
+    return Layer(_conv_init("Conv", kernel, out_channels, init, use_bias, apply_fn), apply_fn)
 
 
 def ConvTranspose(out_channels: int, kernel=2, strides=2, padding: str = "SAME", init: str = "he_normal",
@@ -121,23 +128,12 @@ def ConvTranspose(out_channels: int, kernel=2, strides=2, padding: str = "SAME",
     """Transposed 2-D convolution (learned upsampling), NHWC: ``[B, H, W, C] -> [B, H*s, W*s, out]`` with
     SAME padding. Params ``{"w": [kh, kw, C, out], "b": [out]}``."""
     kernel, strides = _pair(kernel, "kernel"), _pair(strides, "strides")
-    w_init, b_init = get_initializer(init), bias_initializer(init)
 
     def apply_fn(params, x, **kw):
         y = lax.conv_transpose(x, params["w"], strides, padding, dimension_numbers=_DN)
         return y + params["b"] if use_bias else y
 
-    def init_fn(key, input_shape):
-        shape = _check_shape("ConvTranspose", input_shape, 4)
-        cin = shape[-1]
-        fan_in, fan_out = kernel[0] * kernel[1] * cin, kernel[0] * kernel[1] * out_channels
-        k1, k2 = hashrng.split(key, 2)
-        params = {"w": w_init(k1, kernel + (cin, out_channels), fan_in, fan_out)}
-        if use_bias:
-            params["b"] = b_init(k2, (out_channels,), fan_in, fan_out)
-        return _out_shape(apply_fn, params, shape), params
-
-    return Layer(init_fn, apply_fn)
+    return Layer(_conv_init("ConvTranspose", kernel, out_channels, init, use_bias, apply_fn), apply_fn)
 
 
 def Upsample(factor: int = 2) -> Layer:
