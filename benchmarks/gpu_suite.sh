@@ -4,6 +4,7 @@
 # $OUT/results.jsonl with the group name; its whole log goes to $OUT/<name>.log.
 #
 #   bash benchmarks/gpu_suite.sh A      # depth render, renderer training, pipeline row, ring-on-peg ensemble, C2F
+#   bash benchmarks/gpu_suite.sh Q      # depth render and renderer training only (a short lease)
 #   bash benchmarks/gpu_suite.sh B      # C2F training, physics steps, uq_train
 #
 # MuJoCo wheels may be carried in .whl/ (see README, "GPU benchmarks"); they are installed into /tmp/site.
@@ -59,6 +60,10 @@ case "${1:-A}" in
     bench pipeline 150 benchmarks/pipeline.py --scenes 25 --repeats 3 --no-loop-baseline
     bench ringpeg_train 130 benchmarks/ringpeg_train.py --thesis-size --repeats 2 --baseline-members 2
     bench c2f_train 120 benchmarks/c2f_train.py --repeats 1
+    ;;
+  Q)  # the two shortest issue targets, for a short lease
+    bench depth_render 90 benchmarks/depth_render.py --gpu --reps 3 --check 4
+    bench renderer_train 110 benchmarks/renderer_train.py
     ;;
   B)
     bench c2f_train 220 benchmarks/c2f_train.py --repeats 2
