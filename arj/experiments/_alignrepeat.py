@@ -55,8 +55,8 @@ def run_object(object_name: str, task: str, n_scenes: int, key, cfg: LiveConfig,
         from arj.experiments._guided import guided_explorer_for
 
         ckpt = None if out_dir is None else Path(out_dir) / f"renderer_{object_name}.npz"
-        explorer, renderer_info = guided_explorer_for(demo, guided, cfg.area_tolerance, ckpt, progress=bar is not None
-                                                      and bar.enabled)
+        show = bar is not None and bar.enabled
+        explorer, renderer_info = guided_explorer_for(demo, guided, cfg.area_tolerance, ckpt, progress=show)
     t1 = time.perf_counter()
     poses = sim.sample_live_poses(key, n_scenes, object_name, yaw_range_deg=yaw_range_deg)
     result = align_and_repeat(scene, demo, poses, task, cfg, explorer=explorer)

@@ -14,19 +14,19 @@ import dataclasses
 from arj import sim
 from arj.config import field
 from arj.baselines.study import REACH_ROWS
-from arj.experiments.reach import LiveSettings, ReachConfig, run as _run_reach
+from arj.experiments.reach import ReachConfig, run as _run_reach
 
 __all__ = ["DemoConfig", "run"]
 
 
 @dataclasses.dataclass(frozen=True)
 class DemoConfig(ReachConfig):
-    """The reach study on the mug with 5 live scenes, "Ours" only, exploring with the renderer-guided walk."""
+    """The reach study on the mug with 5 live scenes, "Ours" only, exploring with the renderer-guided walk
+    (the reach study's default ``live.explorer``)."""
 
     objects: tuple[str, ...] = field(("mug",), choices=sim.REACH_OBJECTS)
     scenes: int = field(5, ge=1)
     baselines: tuple[str, ...] = field((), choices=REACH_ROWS)  # the learned baselines take far longer than 5 min
-    live: LiveSettings = dataclasses.field(default_factory=lambda: LiveSettings(explorer="guided"))
 
 
 def run(config: DemoConfig, out_dir=None, progress: bool = True) -> dict:

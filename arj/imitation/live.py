@@ -264,6 +264,8 @@ def align_and_repeat(scene, demo: Demo, poses, task: str, cfg: LiveConfig = Live
         int[K, N])`` -- e.g. ``arj.explore.guided_explorer(renderer)``, the renderer-guided walk.
     Returns a ``LiveResult``.
     """
+    if explorer is not None and explore_poses is not None:
+        raise ValueError("explore_poses and explorer are both given: expected at most one of them")
     poses = jnp.asarray(poses, jnp.float32)
     data = sim.live_data(scene, poses)
     if abank is None:
@@ -271,8 +273,6 @@ def align_and_repeat(scene, demo: Demo, poses, task: str, cfg: LiveConfig = Live
     if explorer is None:
         hm, used, v_trace = explore_scan(scene, data, demo, explore_poses, cfg)
     else:
-        if explore_poses is not None:
-            raise ValueError("explore_poses and explorer are both given: expected at most one of them")
         hm, used, v_trace = explorer(scene, data, demo)
     al = align_batch(abank, hm.height)
     jax.block_until_ready(al.T)
