@@ -40,7 +40,6 @@ def main():
     enable_compilation_cache()
     import jax
     import jax.numpy as jnp
-    import numpy as np
 
     from arj import explore as ex
     from arj import sim

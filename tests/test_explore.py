@@ -293,6 +293,99 @@ def test_guided_and_random_loops(drawer):
         ex.explore(scene, data, spec, v_demo, cfg._replace(policy="spiral"))
 
 
+def test_view_footprint_matches_the_rendered_view(drawer):
+    scene, _, _, data = drawer
+    spec = scene.info.heightmap_spec(pixel_size=0.04)      # cells larger than the 48 x 27 camera's pixels
+    h = sim.default_scan_height(scene)
+    d0 = jax.tree_util.tree_map(lambda a: a[0], data)
+    for yaw, tcp in ((0.0, (0.0, 0.0)), (0.6, (-0.1, 0.05))):
+        fp = ex.view_footprint(scene, yaw, h, spec)
+        fr = render_views(scene, d0, sim.facing_down(tcp[0], tcp[1], h, yaw)[None])
+        hm = fuse_heightmap(fr.depth, scene.info.intrinsics, fr.T_world_cam, spec,
+                            gripper_box=scene.info.gripper.gripper_box_array(), max_depth=SCAN_MAX_DEPTH)
+        cam = jnp.asarray(np.asarray(tcp) + ex.camera_offset_xy(scene, yaw, h), jnp.float32)
+        view = np.asarray(ex.in_view(fp, spec, hm.height, cam))
+        seen = np.asarray(hm.seen)
+        # every cell the frame saw is in the predicted view but for boundary cells (centre just outside)
+        assert (seen & ~view).sum() <= 0.12 * seen.sum()
+        # and most of the predicted view was seen (the rest: the cabinet's occlusion shadow)
+        assert (view & seen).sum() >= 0.75 * view.sum()
+        # the central fraction: a sub-view of about fov^2 of the table area
+        half = np.asarray(ex.in_view(ex.view_footprint(scene, yaw, h, spec, 0.5), spec, jnp.zeros(spec.shape), cam))
+        full = np.asarray(ex.in_view(fp, spec, jnp.zeros(spec.shape), cam))
+        assert not (half & ~full).any() and 0.15 < half.sum() / full.sum() < 0.4
+    with pytest.raises(ValueError, match="fov_fraction"):
+        ex.view_footprint(scene, 0.0, h, spec, 0.0)
+
+
+def test_coverage_map_equals_brute_force(drawer):
+    scene = drawer[0]
+    spec = HeightmapSpec(x_min=-0.5, x_max=0.5, y_min=-0.5, y_max=0.5, pixel_size=0.1)   # 10 x 10
+    fp = ex.view_footprint(scene, 0.3, 0.4, spec, 0.6)
+    rng = np.random.default_rng(0)
+    w = rng.random(spec.shape).astype(np.float32)
+    z = np.where(rng.random(spec.shape) < 0.3, 0.25, 0.0).astype(np.float32)
+    cov = np.asarray(ex.coverage_map(jnp.asarray(w), jnp.asarray(z), fp, spec))
+    assert cov.shape == (len(fp.q1), len(fp.q2))
+    brute = np.zeros_like(cov)
+    for i, a in enumerate(fp.q1):
+        for j, b in enumerate(fp.q2):
+            p = fp.A.T @ np.array([a, b], np.float32)
+            brute[i, j] = (w * np.asarray(ex.in_view(fp, spec, jnp.asarray(z), jnp.asarray(p)))).sum()
+    assert np.allclose(cov, brute, atol=1e-4) and cov.max() > 0
+
+
+def test_coverage_goal_heads_for_the_nearest_view_of_the_unseen_mass(drawer):
+    scene = drawer[0]
+    spec = _grid()
+    h = sim.default_scan_height(scene)
+    fp = ex.view_footprint(scene, 0.0, h, spec, 0.4)
+    inside = np.ones(spec.shape, bool)
+    seen = np.zeros(spec.shape, bool)
+    seen[15:35, 15:35] = True
+    pred = np.zeros(spec.shape, np.float32)
+    pred[43:47, 28:32] = 0.2                    # unseen mass at (0.1, 0.4) m: x is already inside the view
+    cam = jnp.zeros(2)
+    d_cov, mass = ex.coverage_direction(pred, seen, cam, spec, inside, fp, fallback_weight=0.0)
+    d_cen, _ = ex.guided_direction(pred, seen, cam, spec, inside, fallback_weight=0.0)
+    assert float(mass) == 16
+    assert float(d_cov[1]) > 0.97 and float(d_cen[0]) > 0.2      # straight up vs diagonal toward the centroid
+    step, _, _ = ex.guided_step(ex.GuidedState.empty(2), pred, seen, cam, spec, inside, 0.01, 0.02, 0.0, 0.0, fp)
+    assert np.allclose(np.asarray(step), 0.01 * np.asarray(d_cov), atol=1e-6)
+    # unseen mass already inside the current view (occluded) does not attract; the centroid rule takes over
+    seen2 = np.ones(spec.shape, bool)
+    seen2[24:26, 27:29] = False
+    pred2 = np.zeros(spec.shape, np.float32)
+    pred2[24:26, 27:29] = 0.2
+    d2, _ = ex.coverage_direction(pred2, seen2, cam, spec, inside, fp, fallback_weight=0.0)
+    d2c, _ = ex.guided_direction(pred2, seen2, cam, spec, inside, fallback_weight=0.0)
+    assert np.allclose(np.asarray(d2), np.asarray(d2c)) and float(d2[0]) > 0.9
+
+
+def test_straight_line_oracle(drawer):
+    scene, spec, v_demo, data = drawer
+    cfg = ex.ExploreConfig(policy="scripted", steps=6, stop_at_target=False, area_tolerance=0.2)
+    o4 = ex.straight_line_oracle(scene, data, spec, v_demo, cfg, n_directions=4)
+    o2 = ex.straight_line_oracle(scene, data, spec, v_demo, cfg, n_directions=2)
+    v = np.asarray(o4.result.v_trace)
+    assert v.shape == (2, 7) and np.all(np.diff(v, axis=1) >= 0)
+    target = 0.8 * v_demo
+    for k in range(2):
+        s = int(o4.steps[k])
+        if s >= 0:
+            assert v[k, s] >= target and (s == 0 or v[k, s - 1] < target)
+        xy = np.asarray(o4.result.xy_trace[k])
+        h = float(o4.heading[k])
+        step = np.array([math.cos(h), math.sin(h)]) * 0.01
+        assert np.allclose(np.diff(xy, axis=0)[:3], step, atol=1e-5)     # a straight walk along its heading
+        assert min(abs(h - a) for a in (0.0, math.pi / 2, math.pi, 3 * math.pi / 2)) < 1e-6
+        # 4 headings include the 2: never slower
+        if int(o2.steps[k]) >= 0:
+            assert 0 <= s <= int(o2.steps[k])
+    with pytest.raises(ValueError, match="n_directions"):
+        ex.straight_line_oracle(scene, data, spec, v_demo, cfg, n_directions=0)
+
+
 # ----------------------------------------------------------------------------------------------------------
 # the Figure 5.4 study
 # ----------------------------------------------------------------------------------------------------------
@@ -320,11 +413,12 @@ def test_exploration_study_small(tmp_path):
     cfg = load_config(study.ExplorationConfig, None, [
         "scenes=2", "camera.width=48", "camera.height=27", "pixel_size=0.01", "renderer.pixel_size=0.04",
         "renderer.pairs=40", "renderer.steps=4", "renderer.eval_every=2", "renderer.widths=[8,8]",
-        "explore.steps=3"])
+        "explore.steps=3", "oracle_directions=2"])
     res = study.run(cfg, tmp_path, progress=False)
     on_disk = json.loads((tmp_path / "results.json").read_text())
     assert on_disk["v_demo"] == res["v_demo"] > 0
-    for p in ("guided", "scripted", "random"):
+    assert tuple(on_disk["policies"]) == study.STUDY_POLICIES
+    for p in study.STUDY_POLICIES:
         r = on_disk["policies"][p]
         runs = np.asarray(r["v_frac_runs"])
         assert runs.shape == (2, 4) and np.all(np.diff(runs, axis=1) >= -1e-9)

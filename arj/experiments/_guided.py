@@ -76,12 +76,18 @@ class ExploreSettings:
     pred_threshold: float = field(0.02, gt=0.0)
     fallback_weight: float = field(1e-3, ge=0.0)
     distance_power: float = field(0.0, ge=0.0, help="guided: weights / distance**p (0 = plain centroid)")
+    goal: str = field("centroid", choices=("centroid", "coverage"),
+                      help="guided: head for the unseen mass' centroid (thesis) or the nearest view that sees it")
+    coverage_slack: float = field(0.0, ge=0.0, lt=1.0, help="coverage goal: views within this fraction of the best")
+    coverage_fov: float = field(0.4, gt=0.0, le=1.0, help="coverage goal: central image fraction that counts as seen")
 
     def to_config(self, policy: str) -> ExploreConfig:
         return ExploreConfig(policy=policy, steps=int(self.steps), step_size=float(self.step_size),
                              height=None if self.height == 0 else float(self.height), buffer=int(self.buffer),
                              pred_threshold=float(self.pred_threshold), fallback_weight=float(self.fallback_weight),
-                             distance_power=float(self.distance_power), stop_at_target=False).check()
+                             distance_power=float(self.distance_power), goal=str(self.goal),
+                             coverage_slack=float(self.coverage_slack), coverage_fov=float(self.coverage_fov),
+                             stop_at_target=False).check()
 
 
 def _small_renderer() -> "RendererSettings":

@@ -8,6 +8,11 @@ scan height, ``explore.step_size`` (1 cm) per step from the workspace centre for
 whole budget: the curves go on after the target, as in the thesis' right plot), fusing one wrist depth frame per
 step into ``h_live``.
 
+Policies (``policies``): ``guided`` (the renderer-guided walk with ``explore.goal``, here the view-coverage
+goal), ``centroid`` (the same walk with the thesis' centroid goal), ``scripted``, ``random``, and ``oracle``
+(``arj.explore.straight_line_oracle``: the best of ``oracle_directions`` straight walks, chosen in hindsight per
+scene; a reference, not a policy).
+
 Reported per policy: V(h_live) / V(h_demo) against steps (mean, std, every run), the steps each run needs to reach
 ``reach_fraction`` (95 %) of V(h_demo) (mean, std, median over the runs that reach it, how many do, and a
 censored mean counting a miss as the budget), and the fraction of the workspace's cells seen when the target
@@ -35,7 +40,7 @@ from arj.config import field, to_dict
 from arj.experiments._main import prepare_out_dir
 from arj.experiments._alignrepeat import pyplot_or_none
 from arj.experiments._guided import DatasetSettings, ExploreSettings, RendererSettings, renderer_for_demo
-from arj.explore import explore, predict
+from arj.explore import explore, predict, straight_line_oracle
 from arj.geometry import HeightmapSpec, object_area
 from arj.io import atomic_write_json, atomic_write_text
 from arj.progress import Progress
@@ -43,8 +48,17 @@ from arj.progress import Progress
 __all__ = ["ExplorationConfig", "run", "THESIS_GUIDED_STEPS", "steps_to_reach", "summarize_policy", "format_table"]
 
 THESIS_GUIDED_STEPS = 25  # thesis 5.2.3: the guided walk reaches the full render "on average in 25 steps"
-LABELS = {"guided": "guided walk", "scripted": "scripted walk", "random": "random walk"}
-COLORS = {"guided": "tab:green", "scripted": "tab:blue", "random": "tab:red"}
+STUDY_POLICIES = ("guided", "centroid", "scripted", "random", "oracle")
+LABELS = {"guided": "guided walk", "centroid": "guided, centroid", "scripted": "scripted walk",
+          "random": "random walk", "oracle": "oracle (line)"}
+COLORS = {"guided": "tab:green", "centroid": "tab:olive", "scripted": "tab:blue", "random": "tab:red",
+          "oracle": "tab:gray"}
+STYLES = {"oracle": "--"}
+
+
+def _study_explore() -> ExploreSettings:
+    # the exploration study's walk: the view-coverage goal (the align-and-repeat studies keep the thesis' centroid)
+    return ExploreSettings(goal="coverage", buffer=4)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,7 +75,9 @@ class ExplorationConfig:
 
     scenes: int = field(20, ge=1)
     seed: int = field(0, ge=0)
-    policies: tuple[str, ...] = field(("guided", "scripted", "random"), choices=("guided", "scripted", "random"))
+    policies: tuple[str, ...] = field(STUDY_POLICIES, choices=STUDY_POLICIES,
+                                      help="guided = explore.goal; centroid = the thesis' rule; oracle = hindsight line")
+    oracle_directions: int = field(16, ge=1, help="headings the straight-line oracle tries")
     yaw_range_deg: tuple[float, float] = (-45.0, 45.0)
     pixel_size: float = field(0.005, gt=0.0, le=0.02, help="live / demo heightmap cell (m)")
     reach_fraction: float = field(0.95, gt=0.0, le=1.0)
@@ -69,7 +85,7 @@ class ExplorationConfig:
     camera: CameraSettings = dataclasses.field(default_factory=CameraSettings)
     dataset: DatasetSettings = dataclasses.field(default_factory=DatasetSettings)
     renderer: RendererSettings = dataclasses.field(default_factory=RendererSettings)
-    explore: ExploreSettings = dataclasses.field(default_factory=ExploreSettings)
+    explore: ExploreSettings = dataclasses.field(default_factory=_study_explore)
 
 
 def steps_to_reach(v_frac, fraction: float = 0.95) -> np.ndarray:
@@ -115,6 +131,18 @@ def _spec(scene, pixel_size: float) -> HeightmapSpec:
     return scene.info.heightmap_spec(pixel_size=pixel_size)
 
 
+def _walk(pol: str, config: ExplorationConfig, scene, data, spec, v_demo, renderer, i: int):
+    """The ``ExploreResult`` of study policy ``pol`` (``STUDY_POLICIES``) on the live scenes."""
+    if pol == "oracle":
+        return straight_line_oracle(scene, data, spec, v_demo, config.explore.to_config("scripted"),
+                                    n_directions=config.oracle_directions).result
+    ecfg = config.explore.to_config("guided" if pol == "centroid" else pol)
+    if pol == "centroid":
+        ecfg = ecfg._replace(goal="centroid")
+    return explore(scene, data, spec, v_demo, ecfg, renderer,
+                   key=jax.random.fold_in(jax.random.PRNGKey(config.seed), 100 + i))
+
+
 def run(config: ExplorationConfig, out_dir: str | Path | None = None, progress: bool = True) -> dict:
     """Run the Figure 5.4 study; returns (and writes to ``out_dir``) the results dict."""
     out = prepare_out_dir(config, out_dir)
@@ -141,8 +169,7 @@ def run(config: ExplorationConfig, out_dir: str | Path | None = None, progress: 
     with Progress(total=len(config.policies), desc="exploration", enabled=progress) as bar:
         for i, pol in enumerate(config.policies):
             t1 = time.perf_counter()
-            res = explore(scene, data, spec, v_demo, config.explore.to_config(pol), renderer,
-                          key=jax.random.fold_in(jax.random.PRNGKey(config.seed), 100 + i))
+            res = _walk(pol, config, scene, data, spec, v_demo, renderer, i)
             v = np.asarray(res.v_trace, np.float64) / v_demo
             seen = np.asarray(res.seen_trace, np.float64)
             timing[f"explore_{pol}_s"] = time.perf_counter() - t1
@@ -175,10 +202,10 @@ def plot_curves(path: Path, traces: dict, fraction: float):
     for pol, (v, _, _) in traces.items():
         x = np.arange(v.shape[1])
         m, s = v.mean(0), v.std(0)
-        ax[0].plot(x, m, color=COLORS.get(pol), label=LABELS.get(pol, pol))
+        ax[0].plot(x, m, color=COLORS.get(pol), ls=STYLES.get(pol, "-"), label=LABELS.get(pol, pol))
         ax[0].fill_between(x, m - s, m + s, color=COLORS.get(pol), alpha=0.15)
         for k in range(v.shape[0]):
-            ax[1].plot(x, v[k], color=COLORS.get(pol), lw=0.7, alpha=0.6,
+            ax[1].plot(x, v[k], color=COLORS.get(pol), ls=STYLES.get(pol, "-"), lw=0.7, alpha=0.6,
                        label=LABELS.get(pol, pol) if k == 0 else None)
     for a in ax:
         a.axhline(fraction, color="k", ls=":", lw=0.8)
@@ -225,7 +252,7 @@ def plot_paths(path: Path, traces: dict, spec, h_demo_extent, k: int = 0):
         return None
     fig, ax = plt.subplots(figsize=(5, 5))
     for pol, (_, _, xy) in traces.items():
-        ax.plot(xy[k, :, 0], xy[k, :, 1], color=COLORS.get(pol), label=LABELS.get(pol, pol))
+        ax.plot(xy[k, :, 0], xy[k, :, 1], color=COLORS.get(pol), ls=STYLES.get(pol, "-"), label=LABELS.get(pol, pol))
     x0, x1, y0, y1 = h_demo_extent
     ax.set_xlim(x0, x1)
     ax.set_ylim(y0, y1)

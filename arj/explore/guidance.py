@@ -41,9 +41,11 @@ from arj.sim.scan import SCAN_MAX_DEPTH, default_scan_height, render_views
 from arj.explore.renderer import Renderer, _apply, coarse_spec, coarsen
 
 __all__ = ["POLICIES", "ExploreConfig", "ExploreResult", "GuidedState", "guided_direction", "guided_step",
+           "ViewFootprint", "view_footprint", "OracleResult", "straight_line_oracle", "in_view", "coverage_map", "coverage_direction",
            "random_step", "scripted_path", "explore", "guided_explore", "guided_explorer", "renderer_factor", "camera_offset_xy"]
 
 POLICIES = ("guided", "random", "scripted")
+GOALS = ("centroid", "coverage")
 
 
 class ExploreConfig(NamedTuple):
@@ -54,7 +56,11 @@ class ExploreConfig(NamedTuple):
     start_xy: TCP start (m); yaw: gripper yaw (rad); buffer: guided direction buffer length (estimates
     averaged); pred_threshold: predicted height (m) that counts as object; fallback_weight: weight of each
     unseen workspace cell relative to a predicted unseen object cell; distance_power: weights divided by
-    distance ** distance_power (``guided_direction``); area_tolerance: stop at V(h_live) >=
+    distance ** distance_power (``guided_direction``); goal: ``"centroid"`` (the thesis: head for the centroid
+    of the expected unseen object mass) or ``"coverage"`` (head for the nearest camera position whose view
+    would take in the most of it, ``coverage_direction``); coverage_slack: a position counts as "most" when it
+    sees >= (1 - coverage_slack) of the best position's mass; coverage_fov: the central fraction of the
+    image a cell must fall in to count as seen by a candidate view (``view_footprint``); area_tolerance: stop at V(h_live) >=
     (1 - area_tolerance) V(h_demo); stop_at_target: stop there (False: always use the whole budget, e.g. for
     plotting full curves); use_scan: run the steps as one ``lax.scan`` (else a Python loop over one jitted,
     vmapped step -- same numbers, ~8x faster with the renderer on XLA:CPU).
@@ -70,6 +76,9 @@ class ExploreConfig(NamedTuple):
     pred_threshold: float = 0.02
     fallback_weight: float = 1e-3
     distance_power: float = 0.0
+    goal: str = "centroid"
+    coverage_slack: float = 0.0
+    coverage_fov: float = 0.4
     area_tolerance: float = 0.05
     stop_at_target: bool = True
     use_scan: bool = False
@@ -90,6 +99,12 @@ class ExploreConfig(NamedTuple):
             raise ValueError(f"ExploreConfig.buffer={self.buffer!r}: expected >= 1 estimates")
         if not 0.0 <= float(self.area_tolerance) < 1.0:
             raise ValueError(f"ExploreConfig.area_tolerance={self.area_tolerance!r}: expected a fraction in [0, 1)")
+        if self.goal not in GOALS:
+            raise ValueError(f"ExploreConfig.goal={self.goal!r}: expected one of {GOALS}")
+        if not 0.0 <= float(self.coverage_slack) < 1.0:
+            raise ValueError(f"ExploreConfig.coverage_slack={self.coverage_slack!r}: expected a fraction in [0, 1)")
+        if not 0.0 < float(self.coverage_fov) <= 1.0:
+            raise ValueError(f"ExploreConfig.coverage_fov={self.coverage_fov!r}: expected a fraction in (0, 1]")
         if float(self.fallback_weight) < 0:
             raise ValueError(f"ExploreConfig.fallback_weight={self.fallback_weight!r}: expected >= 0")
         return self
@@ -171,12 +186,139 @@ def guided_direction(pred, seen, cam_xy, cspec: HeightmapSpec, inside, pred_thre
     return d.astype(jnp.float32), obj.sum().astype(jnp.float32)
 
 
+class ViewFootprint(NamedTuple):
+    """Where the nadir wrist camera looks, for ``coverage_direction`` (numpy; built by ``view_footprint``).
+
+    A: float32[2, 2] world (x, y) offset from the camera -> camera-frame (x, y); lo, hi: float32[2] the image's
+    x/z and y/z bounds (pixel edges); cam_z: camera height above the table (m); q1: float32[Q1], q2: float32[Q2]
+    the candidate camera positions, a grid in the camera-aligned frame (``A @ p``); reach_lo, reach_hi:
+    float32[2] the box of camera ground points the TCP's workspace clip allows (m, world).
+    A table point at (x, y, z) is in the view of a camera above ground point p iff lo <= A (xy - p) /
+    (cam_z - z) <= hi (componentwise)."""
+
+    A: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    cam_z: float
+    q1: np.ndarray
+    q2: np.ndarray
+    reach_lo: np.ndarray
+    reach_hi: np.ndarray
+
+
+def view_footprint(scene, yaw: float, height: float, cspec: HeightmapSpec, fov_fraction: float = 1.0) -> ViewFootprint:
+    """The wrist camera's ``ViewFootprint`` for the gripper facing down at ``yaw`` (rad) with its TCP ``height``
+    (m) above the table, keeping the central ``fov_fraction`` of the image's extent about the principal point
+    (1 = the whole image; less counts only cells seen from steeply above, which the object does not occlude);
+    candidates on a grid of ``cspec.pixel_size`` (m) over the reachable ground points."""
+    if not 0.0 < float(fov_fraction) <= 1.0:
+        raise ValueError(f"fov_fraction={fov_fraction!r}: expected a fraction in (0, 1]")
+    c, s = math.cos(yaw), math.sin(yaw)
+    T = np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, height], [0, 0, 0, 1.0]]) @ _gr.RX_PI
+    T = T @ scene.info.gripper.T_ee_cam_array()
+    R, cam_z = T[:3, :3], float(T[2, 3])
+    if not (abs(R[2, 2] + 1.0) < 1e-6 and cam_z > 0):
+        raise ValueError(f"yaw={yaw!r}, height={height!r}: the coverage goal needs a camera looking straight down "
+                         f"from above the table (camera z axis {R[:, 2].round(4).tolist()}, height {cam_z:.3f} m)")
+    A = R[:2, :2].T
+    it = scene.info.intrinsics
+    lo = np.array([(-0.5 - it.cx) / it.fx, (-0.5 - it.cy) / it.fy])
+    hi = np.array([(it.width - 0.5 - it.cx) / it.fx, (it.height - 0.5 - it.cy) / it.fy])
+    lo, hi = lo * float(fov_fraction), hi * float(fov_fraction)
+    off = T[:2, 3]  # camera ground point minus TCP (x, y): the TCP sits at the origin here
+    x0, x1, y0, y1 = scene.info.bounds
+    reach_lo, reach_hi = np.array([x0, y0]) + off, np.array([x1, y1]) + off
+    corners = np.array([[a, b] for a in (reach_lo[0], reach_hi[0]) for b in (reach_lo[1], reach_hi[1])]) @ A.T
+    px = float(cspec.pixel_size)
+    q1 = np.arange(corners[:, 0].min(), corners[:, 0].max() + px / 2, px)
+    q2 = np.arange(corners[:, 1].min(), corners[:, 1].max() + px / 2, px)
+    f32 = lambda a: np.asarray(a, np.float32)  # noqa: E731
+    return ViewFootprint(f32(A), f32(lo), f32(hi), cam_z, f32(q1), f32(q2), f32(reach_lo), f32(reach_hi))
+
+
+def _view_axes(fp: ViewFootprint, cspec: HeightmapSpec, z):
+    """Camera-aligned coordinates ``(a1, a2)`` float32[R, C] of the cell centres and their depth below the
+    camera ``float32[R, C]`` (m) for cell heights ``z``."""
+    x, y = cell_centers(cspec)
+    X, Y = jnp.broadcast_to(x[None, :], cspec.shape), jnp.broadcast_to(y[:, None], cspec.shape)
+    A = jnp.asarray(fp.A)
+    a1 = A[0, 0] * X + A[0, 1] * Y
+    a2 = A[1, 0] * X + A[1, 1] * Y
+    return a1, a2, jnp.maximum(fp.cam_z - z, 1e-3)
+
+
+def in_view(fp: ViewFootprint, cspec: HeightmapSpec, z, cam_xy):
+    """bool[R, C]: the cells of ``cspec`` (heights ``z`` float[R, C], m) inside the view of the camera above
+    ground point ``cam_xy`` float[2] (m); occlusion is ignored."""
+    a1, a2, depth = _view_axes(fp, cspec, z)
+    q = jnp.asarray(fp.A) @ cam_xy
+    u, v = (a1 - q[0]) / depth, (a2 - q[1]) / depth
+    return (u >= fp.lo[0]) & (u <= fp.hi[0]) & (v >= fp.lo[1]) & (v <= fp.hi[1])
+
+
+def coverage_map(weight, z, fp: ViewFootprint, cspec: HeightmapSpec):
+    """float32[Q1, Q2]: for every candidate camera position of ``fp`` (its ``q1`` x ``q2`` grid), the sum of
+    ``weight`` float[R, C] over the cells (heights ``z`` float[R, C], m) its view would take in. Exact for any
+    yaw and per-cell height: the in-view test splits into one test per camera axis, so the map is one
+    contraction ``sum_c I1[i, c] w[c] I2[j, c]`` (O(Q (Q1 + Q2) R C) multiply-adds, no [Q1, Q2, R, C] array)."""
+    a1, a2, depth = _view_axes(fp, cspec, z)
+    q1, q2 = jnp.asarray(fp.q1), jnp.asarray(fp.q2)
+    u = (a1[None] - q1[:, None, None]) / depth[None]
+    v = (a2[None] - q2[:, None, None]) / depth[None]
+    I1 = ((u >= fp.lo[0]) & (u <= fp.hi[0])).astype(jnp.float32)
+    I2 = ((v >= fp.lo[1]) & (v <= fp.hi[1])).astype(jnp.float32)
+    return jnp.einsum("irc,rc,jrc->ij", I1, weight.astype(jnp.float32), I2)
+
+
+def coverage_direction(pred, seen, cam_xy, cspec: HeightmapSpec, inside, fp: ViewFootprint,
+                       pred_threshold: float = 0.02, fallback_weight: float = 1e-3, slack: float = 0.0):
+    """Direction to the nearest camera position that would see most of the expected unseen object mass.
+
+    The weights are those of ``guided_direction`` (unseen predicted object cells 1, other unseen workspace
+    cells ``fallback_weight``) minus the cells already inside the current view (unseen there means occluded
+    or mispredicted: moving closer does not reveal them). ``coverage_map`` scores every reachable candidate
+    position; the goal is the candidate nearest ``cam_xy`` among those scoring >= (1 - ``slack``) of the best.
+    Falls back to ``guided_direction`` when no candidate sees any weight or the goal is within half a cell.
+
+    Args: as ``guided_direction``, plus ``fp`` the ``ViewFootprint`` (``view_footprint``); ``pred`` also gives
+    the cell heights for the view test (table height 0 where nothing is predicted).
+    Returns ``(direction float32[2] unit vector or 0, mass float32)``."""
+    z = jnp.where(pred > pred_threshold, pred, 0.0)
+    unseen = (~seen) & inside
+    obj = (pred > pred_threshold) & unseen
+    w = (obj.astype(jnp.float32) + fallback_weight * unseen.astype(jnp.float32))
+    w = w * (~in_view(fp, cspec, z, cam_xy)).astype(jnp.float32)
+    cov = coverage_map(w, z, fp, cspec)
+    q1, q2 = jnp.asarray(fp.q1), jnp.asarray(fp.q2)
+    Q = jnp.stack(jnp.meshgrid(q1, q2, indexing="ij"), -1)            # [Q1, Q2, 2] camera-aligned
+    P = Q @ jnp.asarray(fp.A)                                          # world: p = A^T q (rows)
+    ok = jnp.all((P >= fp.reach_lo - 1e-6) & (P <= fp.reach_hi + 1e-6), -1)
+    cov = jnp.where(ok, cov, -1.0)
+    best = cov.max()
+    good = ok & (cov >= (1.0 - slack) * best) & (best > 0)
+    dist = jnp.linalg.norm(P - cam_xy, axis=-1)
+    k = jnp.argmin(jnp.where(good, dist, jnp.inf).ravel())
+    d = P.reshape(-1, 2)[k] - cam_xy
+    nd = jnp.linalg.norm(d)
+    use = (best > 0) & (nd > 0.5 * cspec.pixel_size)
+    d_fb, mass = guided_direction(pred, seen, cam_xy, cspec, inside, pred_threshold, fallback_weight)
+    d = jnp.where(use, d / jnp.maximum(nd, 1e-12), d_fb)
+    return d.astype(jnp.float32), mass
+
+
 def guided_step(state: GuidedState, pred, seen, cam_xy, cspec: HeightmapSpec, inside, step_size: float = 0.01,
-                pred_threshold: float = 0.02, fallback_weight: float = 1e-3, distance_power: float = 0.0):
-    """One guided move: push ``guided_direction`` into the buffer and step ``step_size`` (m) along the mean of
-    the buffered directions (no move while that mean is ~0). Returns ``(delta_xy float32[2] m, new_state,
-    mass)``. Pure; vmappable. Arguments as ``guided_direction``."""
-    d, mass = guided_direction(pred, seen, cam_xy, cspec, inside, pred_threshold, fallback_weight, distance_power)
+                pred_threshold: float = 0.02, fallback_weight: float = 1e-3, distance_power: float = 0.0,
+                footprint: ViewFootprint | None = None, coverage_slack: float = 0.0):
+    """One guided move: push the direction estimate into the buffer and step ``step_size`` (m) along the mean
+    of the buffered directions (no move while that mean is ~0). The estimate is ``guided_direction`` (the
+    thesis' centroid goal), or ``coverage_direction`` when ``footprint`` (a ``ViewFootprint``) is given.
+    Returns ``(delta_xy float32[2] m, new_state, mass)``. Pure; vmappable. Arguments as ``guided_direction``."""
+    if footprint is None:
+        d, mass = guided_direction(pred, seen, cam_xy, cspec, inside, pred_threshold, fallback_weight,
+                                   distance_power)
+    else:
+        d, mass = coverage_direction(pred, seen, cam_xy, cspec, inside, footprint, pred_threshold,
+                                     fallback_weight, coverage_slack)
     B = state.buf.shape[0]
     buf = state.buf.at[state.n % B].set(d)
     n = state.n + 1
@@ -240,6 +382,8 @@ def _fns(scene, cfg, spec, cspec, r_static, threshold):
     in_coarse = jnp.asarray(_inside(cspec, scene.info.bounds))
     n_ws = jnp.maximum(in_fine.sum(), 1)
     lo, hi = jnp.array([x0, y0], jnp.float32), jnp.array([x1, y1], jnp.float32)
+    fp = view_footprint(scene, cfg.yaw, height, cspec, cfg.coverage_fov) if (cfg.policy == "guided" and cfg.goal == "coverage") \
+        else None
 
     def look(d, xy, hm):
         T = _gr.facing_down(xy[0], xy[1], height, cfg.yaw)
@@ -266,7 +410,8 @@ def _fns(scene, cfg, spec, cspec, r_static, threshold):
             ch = coarsen(hm.height, hm.seen, r_static[2])
             pred = jnp.maximum(_apply(params, ch.height, ch.seen, zc, r_static[0]), 0.0) * zc
             delta, gs2, _ = guided_step(gs, pred, ch.seen, xy + off, cspec, in_coarse, cfg.step_size,
-                                        cfg.pred_threshold, cfg.fallback_weight, cfg.distance_power)
+                                        cfg.pred_threshold, cfg.fallback_weight, cfg.distance_power, fp,
+                                        cfg.coverage_slack)
             nxt = xy + delta
         elif cfg.policy == "random":
             gs2 = gs
@@ -321,7 +466,7 @@ def _run(scene, data, params, path, keys, cfg, v_demo, **static):
     Both give the same numbers."""
     # the first frame does not depend on the policy: one compiled program for all policies
     icfg = cfg._replace(policy="scripted", steps=0, pred_threshold=0.0, fallback_weight=0.0, distance_power=0.0,
-                        use_scan=False)
+                        goal="centroid", coverage_slack=0.0, coverage_fov=1.0, use_scan=False)
     istatic = dict(static, cspec=static["spec"], r_static=None)
     carry, seen0 = _init_batch(scene, data, keys, v_demo, icfg, **istatic)
     v0, xy0 = carry[7], carry[0]
@@ -345,6 +490,29 @@ def _run(scene, data, params, path, keys, cfg, v_demo, **static):
     return ExploreResult(hm, used, v_trace, xy_trace, seen_trace, reached, jnp.float32(target))
 
 
+def _normalize(scene, cfg: ExploreConfig) -> ExploreConfig:
+    """Validated ``cfg`` with the scan height filled in and every field in canonical (hashable) form."""
+    cfg = cfg.check()
+    if cfg.height is None:
+        cfg = cfg._replace(height=default_scan_height(scene))
+    cfg = cfg._replace(height=float(cfg.height), start_xy=tuple(float(v) for v in cfg.start_xy),
+                       yaw=float(cfg.yaw), step_size=float(cfg.step_size), steps=int(cfg.steps),
+                       area_tolerance=float(cfg.area_tolerance), pred_threshold=float(cfg.pred_threshold),
+                       fallback_weight=float(cfg.fallback_weight), buffer=int(cfg.buffer),
+                       distance_power=float(cfg.distance_power), goal=str(cfg.goal),
+                       coverage_slack=float(cfg.coverage_slack), coverage_fov=float(cfg.coverage_fov),
+                       stop_at_target=bool(cfg.stop_at_target), use_scan=bool(cfg.use_scan))
+    return cfg
+
+
+def _batch_size(data) -> int:
+    """K of batched ``mjx.Data``; ValueError for unbatched data."""
+    K = int(data.qpos.shape[0]) if data.qpos.ndim == 2 else 0
+    if K < 1:
+        raise ValueError(f"data.qpos.shape={tuple(data.qpos.shape)}: expected batched live scenes (K, nq)")
+    return K
+
+
 def explore(scene, data, spec: HeightmapSpec, v_demo, cfg: ExploreConfig = ExploreConfig(),
             renderer: Renderer | None = None, key=None, threshold: float | None = None) -> ExploreResult:
     """Explore K live scenes at once with policy ``cfg.policy`` (see the module docstring).
@@ -359,18 +527,8 @@ def explore(scene, data, spec: HeightmapSpec, v_demo, cfg: ExploreConfig = Explo
     """
     from arj.geometry import DEFAULT_OBJECT_THRESHOLD
 
-    cfg = cfg.check()
-    if cfg.height is None:
-        cfg = cfg._replace(height=default_scan_height(scene))
-    cfg = cfg._replace(height=float(cfg.height), start_xy=tuple(float(v) for v in cfg.start_xy),
-                       yaw=float(cfg.yaw), step_size=float(cfg.step_size), steps=int(cfg.steps),
-                       area_tolerance=float(cfg.area_tolerance), pred_threshold=float(cfg.pred_threshold),
-                       fallback_weight=float(cfg.fallback_weight), buffer=int(cfg.buffer),
-                       distance_power=float(cfg.distance_power),
-                       stop_at_target=bool(cfg.stop_at_target), use_scan=bool(cfg.use_scan))
-    K = int(data.qpos.shape[0]) if data.qpos.ndim == 2 else 0
-    if K < 1:
-        raise ValueError(f"data.qpos.shape={tuple(data.qpos.shape)}: expected batched live scenes (K, nq)")
+    cfg = _normalize(scene, cfg)
+    K = _batch_size(data)
     if not float(v_demo) > 0:
         raise ValueError(f"v_demo={v_demo!r}: expected a positive V(h_demo) in cells")
     if cfg.policy == "guided":
@@ -391,6 +549,59 @@ def explore(scene, data, spec: HeightmapSpec, v_demo, cfg: ExploreConfig = Explo
     thr = DEFAULT_OBJECT_THRESHOLD if threshold is None else float(threshold)
     return _run(scene, data, params, path, keys, cfg, jnp.float32(v_demo), spec=spec, cspec=cspec,
                 r_static=r_static, threshold=thr)
+
+
+class OracleResult(NamedTuple):
+    """``straight_line_oracle``'s outcome for K scenes: ``result`` the ``ExploreResult`` of each scene's best
+    heading (as if that walk had been chosen); ``heading`` float32[K] that heading (rad, world); ``steps``
+    int32[K] its moves to the target (-1: no heading reaches it within the budget)."""
+
+    result: ExploreResult
+    heading: jax.Array
+    steps: jax.Array
+
+
+def straight_line_oracle(scene, data, spec: HeightmapSpec, v_demo, cfg: ExploreConfig = ExploreConfig(),
+                         n_directions: int = 16, threshold: float | None = None) -> OracleResult:
+    """A hindsight reference for the walks: from ``cfg.start_xy``, walk ``cfg.steps`` moves of ``cfg.step_size``
+    in a straight line along each of ``n_directions`` headings (evenly spaced, 0 = +x), fusing a frame per
+    move as ``explore`` does, and keep for every scene the heading that first reaches (1 - ``area_tolerance``)
+    V(h_demo) (or, when none does, the one ending highest). It knows the answer, so no policy that must find
+    the object should beat it by much; its steps show how far a walk is from the fastest straight one.
+
+    Args as ``explore`` (``cfg.policy`` is ignored; ``cfg.stop_at_target`` is kept). Cost: ``n_directions``
+    walks of K scenes. Returns ``OracleResult``."""
+    from arj.geometry import DEFAULT_OBJECT_THRESHOLD
+
+    if int(n_directions) < 1:
+        raise ValueError(f"n_directions={n_directions!r}: expected >= 1 headings")
+    cfg = _normalize(scene, cfg._replace(policy="scripted"))
+    K = _batch_size(data)
+    thr = DEFAULT_OBJECT_THRESHOLD if threshold is None else float(threshold)
+    off = camera_offset_xy(scene, cfg.yaw, cfg.height)
+    keys = jax.random.split(jax.random.PRNGKey(0), K)
+    target = (1.0 - cfg.area_tolerance) * float(v_demo)
+    runs, first = [], []
+    for k in range(int(n_directions)):
+        a = 2.0 * math.pi * k / int(n_directions)
+        path = (np.asarray(cfg.start_xy) + off)[None] + cfg.step_size * np.arange(cfg.steps + 1)[:, None] \
+            * np.array([[math.cos(a), math.sin(a)]])
+        r = _run(scene, data, None, jnp.asarray(path, jnp.float32), keys, cfg, jnp.float32(v_demo), spec=spec,
+                 cspec=spec, r_static=None, threshold=thr)
+        runs.append(r)
+        hit = np.asarray(r.v_trace) >= target
+        first.append(np.where(hit.any(1), hit.argmax(1), np.iinfo(np.int32).max))
+    first = np.stack(first)                                               # [D, K]
+    v_end = np.stack([np.asarray(r.v_trace)[:, -1] for r in runs])        # [D, K]
+    reached = (first < np.iinfo(np.int32).max).any(0)
+    best = np.where(reached, first.argmin(0), v_end.argmax(0))            # [K]
+    pick = jnp.asarray(best)
+    stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *[r for r in runs])
+    chosen = jax.tree_util.tree_map(
+        lambda a: a[pick, jnp.arange(K)] if a.ndim >= 2 else a[0], stacked)
+    steps = np.where(reached, first[best, np.arange(K)], -1).astype(np.int32)
+    heading = (2.0 * math.pi * best / int(n_directions)).astype(np.float32)
+    return OracleResult(chosen, jnp.asarray(heading), jnp.asarray(steps))
 
 
 def guided_explore(scene, data, demo, renderer: Renderer, cfg: ExploreConfig = ExploreConfig()):

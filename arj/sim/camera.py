@@ -271,7 +271,7 @@ def _geom_hit(t, g, x, y, A, p, M, inside, size):
         lx = _aff([bc(Mg[0][j]) for j in range(3)], x, y)
         ly = _aff([bc(Mg[1][j]) for j in range(3)], x, y)
         lz = _aff([bc(Mg[2][j]) for j in range(3)], x, y)
-        px, py, pz = bc(pg[0]), bc(pg[1]), bc(pg[2])
+        pz = bc(pg[2])
         si = bc(sgn_in)
         # l x p, affine in (x, y)
         cp0 = _aff([bc(pg[2] * Mg[1][j] - pg[1] * Mg[2][j]) for j in range(3)], x, y)
