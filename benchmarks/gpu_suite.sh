@@ -4,6 +4,7 @@
 # $OUT/results.jsonl with the group name; its whole log goes to $OUT/<name>.log.
 #
 #   bash benchmarks/gpu_suite.sh A      # depth render, renderer training, pipeline row, ring-on-peg ensemble, C2F
+#   bash benchmarks/gpu_suite.sh C      # the same five, shorter (a lease of ~8 minutes)
 #   bash benchmarks/gpu_suite.sh Q      # depth render and renderer training only (a short lease)
 #   bash benchmarks/gpu_suite.sh B      # C2F training, physics steps, uq_train
 #
@@ -60,6 +61,13 @@ case "${1:-A}" in
     bench pipeline 150 benchmarks/pipeline.py --scenes 25 --repeats 3 --no-loop-baseline
     bench ringpeg_train 130 benchmarks/ringpeg_train.py --thesis-size --repeats 2 --baseline-members 2
     bench c2f_train 120 benchmarks/c2f_train.py --repeats 1
+    ;;
+  C)  # every issue's GPU number once, shorter, for a lease of ~8 minutes
+    bench depth_render 70 benchmarks/depth_render.py --gpu --reps 3 --check 4
+    bench renderer_train 90 benchmarks/renderer_train.py
+    bench pipeline 110 benchmarks/pipeline.py --scenes 25 --repeats 2 --no-loop-baseline
+    bench c2f_train 80 benchmarks/c2f_train.py --repeats 1
+    bench ringpeg_train 100 benchmarks/ringpeg_train.py --thesis-size --repeats 1 --baseline-members 2
     ;;
   Q)  # the two shortest issue targets, for a short lease
     bench depth_render 90 benchmarks/depth_render.py --gpu --reps 3 --check 4

@@ -90,6 +90,18 @@ def test_guided_explorer_drives_align_and_repeat(mug_reach):
     assert not r.refused.any()
     assert (r.frames_used < 31).all() and (r.v_live >= 0.9 * demo.v_demo).all(), (r.frames_used, r.v_live)
     assert r.pos_err_mm.max() < 3.0 and r.yaw_err_deg.max() < 1.5, (r.pos_err_mm, r.yaw_err_deg)
+    assert not r.looked_again.any()
+    # unsure after the walk (every valid scene is, below a confidence bar of 1.01): the scripted scan is fused
+    # into h_live and the scene aligned again; look_again=False refuses straight away
+    n_scan = sim.default_scan_poses(scene).shape[0]
+    unsure = align_and_repeat(scene, demo, poses, "reach", LIVE._replace(min_confidence=1.01), explorer=explorer)
+    assert unsure.looked_again.all() and unsure.refused.all()
+    assert (unsure.frames_used > r.frames_used).all() and (unsure.frames_used <= r.frames_used + n_scan).all()
+    assert (unsure.v_live >= r.v_live).all()
+    blunt = align_and_repeat(scene, demo, poses, "reach", LIVE._replace(min_confidence=1.01, look_again=False),
+                             explorer=explorer)
+    assert not blunt.looked_again.any() and blunt.refused.all()
+    assert np.array_equal(blunt.frames_used, r.frames_used)
     with pytest.raises(ValueError, match="explore_poses"):
         align_and_repeat(scene, demo, poses, "reach", LIVE, explore_poses=np.eye(4)[None], explorer=explorer)
 
@@ -107,6 +119,17 @@ def test_button_one_shot_succeeds():
     data = sim.live_data(scene, poses)
     ok, _, _ = _check_outcome(scene, "button", data, np.repeat(demo.X_demo_start[None], 2, 0), demo.actions, LIVE)
     assert not ok.any()
+
+
+def test_scene_keys_depend_on_the_name_not_the_list():
+    from arj.experiments._alignrepeat import split_keys
+
+    full = split_keys(0, ("mug", "camera", "kettle", "shoe"))
+    alone = split_keys(0, ("kettle",))
+    swapped = split_keys(0, ("shoe", "kettle"))
+    assert np.array_equal(full["kettle"], alone["kettle"]) and np.array_equal(full["kettle"], swapped["kettle"])
+    assert not np.array_equal(full["mug"], full["camera"])
+    assert not np.array_equal(full["mug"], split_keys(1, ("mug",))["mug"])
 
 
 def test_reach_study_results_layout(tmp_path):

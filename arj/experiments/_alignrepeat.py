@@ -80,7 +80,7 @@ def scene_records(r: LiveResult) -> list[dict]:
                     "yaw_err_deg": float(r.yaw_err_deg[k]), "align_pos_err_mm": float(r.align_pos_err_mm[k]),
                     "align_yaw_err_deg": float(r.align_yaw_err_deg[k]), "frames_used": int(r.frames_used[k]),
                     "v_live": int(r.v_live[k]), "confidence": float(r.confidence[k]), "score": float(r.score[k]),
-                    "dyaw_deg": float(r.dyaw_deg[k])})
+                    "dyaw_deg": float(r.dyaw_deg[k]), "looked_again": bool(r.looked_again[k])})
     return out
 
 
@@ -124,9 +124,13 @@ def plot_alignment(path: Path, name: str, demo, r: LiveResult, k: int = 0) -> Pa
 
 
 def split_keys(seed: int, names) -> dict:
-    """One PRNG key per name, from ``seed`` (the same names and seed give the same scenes in every study)."""
-    keys = jax.random.split(jax.random.PRNGKey(seed), len(names))
-    return dict(zip(names, keys))
+    """One PRNG key per name: ``fold_in(PRNGKey(seed), crc32(name))``. A name's key depends on the seed and
+    the name only, never on which other names run or their order, so a study run on one object alone draws
+    the same live scenes as that object's row of the full run."""
+    import zlib
+
+    base = jax.random.PRNGKey(seed)
+    return {n: jax.random.fold_in(base, zlib.crc32(str(n).encode()) & 0x7FFFFFFF) for n in names}
 
 
 def write_outputs(out: Path | None, table_file: str, table: str, results: dict, progress: bool) -> dict:

@@ -67,11 +67,12 @@ class LiveSettings:
     map_margin: float = field(0.03, ge=0.0)
     explorer: str = field("guided", choices=EXPLORERS, help="guided: the renderer-guided walk (settings in "
                                                             "[guided]); scan: the scripted scan")
+    look_again: bool = field(True, help="unsure after the walk: fuse the scripted scan and align again")
 
     def to_live(self) -> LiveConfig:
         return LiveConfig(area_tolerance=self.area_tolerance, min_confidence=self.min_confidence,
                           border_cells=self.border_cells, move_steps=self.move_steps, pixel_size=self.pixel_size,
-                          map_margin=self.map_margin)
+                          map_margin=self.map_margin, look_again=bool(self.look_again))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -13,11 +13,16 @@ Policies (``ExploreConfig.policy``):
   ``pred_threshold`` and not seen); the direction from the camera's ground point to their centroid is
   pushed into a ring buffer of the last ``buffer`` estimates and the step goes along the buffer's mean
   (the thesis' cure for oscillation). A tiny weight ``fallback_weight`` on every unseen workspace cell
-  keeps it moving toward unexplored space when nothing unseen is predicted.
+  keeps it moving toward unexplored space when nothing unseen is predicted. With ``goal="coverage"`` the
+  estimate is instead the direction to the nearest camera position whose view would take in the most of that
+  mass (``coverage_direction``: an exact nadir-camera footprint per cell height, ``view_footprint``), which
+  moves only as far as the camera must: on Figure 5.4's scenes 16.6 steps against the centroid's 19.9.
 * ``"random"``: a step of ``step_size`` in a uniformly random direction (``random_step``).
 * ``"scripted"``: the camera's ground point walks, ``step_size`` per step, from its start to the midpoint of
   the workspace's -y edge, then diagonally through the midpoints of the +x, +y, -x edges and back
   (``scripted_path``).
+
+``straight_line_oracle`` is a hindsight reference, not a policy: the best of several straight walks per scene.
 
 ``explore`` runs K scenes at once: ``jax.vmap`` over the scenes of the step function, the steps either one
 ``lax.scan`` (``use_scan``) or a Python loop over the jitted, vmapped step (default; see ``_run``). Frame 0 is

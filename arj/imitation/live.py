@@ -14,7 +14,8 @@ Live phase (thesis 5.1.2, ``align_and_repeat``), batched over K scenes with ``ja
 2. **Align.** ``arj.align.align_batch`` on the demo bank gives ``T`` with ``p_live = T @ p_demo``.
 3. **Refuse or act.** A scene is *refused* (a reported, counted outcome; nothing is executed) when the
    alignment is invalid, its ``confidence`` is below ``min_confidence``, or the live object touches the
-   border of the map (partly outside the workspace).
+   border of the map (partly outside the workspace). Before refusing for low confidence after a walk, the
+   scene gets the scripted scan fused in and is aligned again (``LiveConfig.look_again``).
 4. **Move and replay.** The position controller servos the end effector to ``T @ X_demo_start``
    (``move_steps`` control periods), then the recorded velocities are replayed open-loop, all in one
    ``lax.scan`` of ``arj.sim.gripper.step`` (one physics compile per scene model).
@@ -32,7 +33,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from arj.align import AlignBank, align_batch, make_align_bank
-from arj.geometry import HeightmapSpec, empty_heightmap, fuse_heightmap, invert, object_area, object_mask, se3_log
+from arj.geometry import (HeightmapSpec, empty_heightmap, fuse_heightmap, invert, merge_heightmaps, object_area,
+                          object_mask, se3_log)
 from arj.imitation.demo import Demo, make_demo
 from arj.imitation.experts import ExpertConfig, expert_actions
 from arj import sim
@@ -52,6 +54,10 @@ class LiveConfig(NamedTuple):
     map_margin: m added around the workspace on each side of the heightmap (so an object inside the
       workspace never touches the map border).
     pixel_size: heightmap cell (m).
+    look_again: when an ``explorer`` is given and a scene's alignment is valid but below ``min_confidence``,
+      fuse the scripted scan into that scene's ``h_live`` and align it again before refusing (the walk stops
+      on V(h_live), which can be reached before the object's small asymmetric parts -- the drawer's handles --
+      are seen well enough to tell it from its flip).
     """
 
     area_tolerance: float = 0.05
@@ -62,6 +68,7 @@ class LiveConfig(NamedTuple):
     w_max: float = 1.0
     map_margin: float = 0.03
     pixel_size: float = 0.002
+    look_again: bool = True
 
 
 class DemoCheck(NamedTuple):
@@ -81,7 +88,9 @@ class LiveResult(NamedTuple):
     align_yaw_err_deg: [K] error of ``T @ X_demo_start`` against the true target; frames_used: int [K];
     v_live: int [K] V(h_live) when exploration stopped; confidence, score, dyaw_deg: [K];
     T: [K, 4, 4]; scores: [K, A] and angles_deg [A] the score curves; h_live: [K, rows, cols];
-    align_ms_per_scene: wall time of the batched alignment / K (ms, after compilation).
+    align_ms_per_scene: wall time of the batched alignment / K (ms, after compilation); looked_again: bool [K]
+    the scenes that were unsure after the explorer and got the scripted scan too (``LiveConfig.look_again``;
+    their ``frames_used`` counts both, their ``v_live`` is V of the merged map).
     """
 
     poses: np.ndarray
@@ -101,6 +110,7 @@ class LiveResult(NamedTuple):
     angles_deg: np.ndarray
     h_live: np.ndarray
     align_ms_per_scene: float
+    looked_again: np.ndarray
 
 
 def live_spec(scene, cfg: LiveConfig = LiveConfig()) -> HeightmapSpec:
@@ -247,6 +257,28 @@ def _touches_border(h, threshold, cells):
     return jnp.any(m & ~inner, axis=(-2, -1))
 
 
+def _look_again(scene, data, demo, abank, cfg: LiveConfig, walked: bool, hm, al, used, v_live):
+    """``LiveConfig.look_again``: for the valid scenes aligned below ``min_confidence`` after a walk
+    (``walked``), fuse the scripted scan into ``hm`` and align again. Returns ``(hm, al, used, v_live,
+    looked_again bool[K])`` with only those scenes changed."""
+    again = np.asarray(al.valid & (al.confidence < cfg.min_confidence))
+    if not (cfg.look_again and walked and again.any()):
+        return hm, al, used, v_live, np.zeros(again.shape, bool)
+    hm_scan, used_scan, _ = explore_scan(scene, data, demo, None, cfg)
+    merged = merge_heightmaps(hm, hm_scan)
+    al2 = align_batch(abank, merged.height)
+    pick = jnp.asarray(again)
+
+    def sel(a, b):
+        return jnp.where(pick.reshape((-1,) + (1,) * (jnp.ndim(a) - 1)), b, a)
+
+    hm = jax.tree_util.tree_map(sel, hm, merged)
+    al = jax.tree_util.tree_map(sel, al, al2)
+    used = jnp.where(pick, used + used_scan, used)
+    v_live = jnp.where(pick, object_area(merged.height, demo.object_threshold), v_live)
+    return hm, al, used, v_live, again
+
+
 def align_and_repeat(scene, demo: Demo, poses, task: str, cfg: LiveConfig = LiveConfig(),
                      abank: AlignBank | None = None, explore_poses=None, explorer=None) -> LiveResult:
     """The live phase in K scenes at once (see the module docstring).
@@ -279,6 +311,9 @@ def align_and_repeat(scene, demo: Demo, poses, task: str, cfg: LiveConfig = Live
     t0 = time.perf_counter()
     jax.block_until_ready(align_batch(abank, hm.height).T)
     align_ms = (time.perf_counter() - t0) * 1000.0 / poses.shape[0]
+    v_live = v_trace[jnp.arange(poses.shape[0]), used - 1]
+    hm, al, used, v_live, again = _look_again(scene, data, demo, abank, cfg, explorer is not None, hm, al, used,
+                                              v_live)
     refused = (~al.valid) | (al.confidence < cfg.min_confidence) | _touches_border(hm.height, demo.object_threshold,
                                                                                   cfg.border_cells)
     X = jnp.asarray(demo.X_demo_start, jnp.float32)
@@ -293,8 +328,8 @@ def align_and_repeat(scene, demo: Demo, poses, task: str, cfg: LiveConfig = Live
     refused = np.asarray(refused)
     return LiveResult(poses=np.asarray(poses), refused=refused, success=ok & ~refused, pos_err_mm=pos,
                       yaw_err_deg=yaw, align_pos_err_mm=np.asarray(a_pos), align_yaw_err_deg=np.asarray(a_yaw),
-                      frames_used=np.asarray(used), v_live=np.asarray(v_trace[jnp.arange(poses.shape[0]), used - 1]),
+                      frames_used=np.asarray(used), v_live=np.asarray(v_live),
                       confidence=np.asarray(al.confidence), score=np.asarray(al.score),
                       dyaw_deg=np.asarray(al.dyaw_deg), T=np.asarray(al.T), scores=np.asarray(al.scores),
                       angles_deg=np.asarray(al.angles_deg[0]), h_live=np.asarray(hm.height),
-                      align_ms_per_scene=float(align_ms))
+                      align_ms_per_scene=float(align_ms), looked_again=np.asarray(again))
