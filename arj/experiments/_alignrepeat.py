@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import sys
 import time
+import zlib
 from pathlib import Path
 
 import jax
@@ -127,8 +128,6 @@ def split_keys(seed: int, names) -> dict:
     """One PRNG key per name: ``fold_in(PRNGKey(seed), crc32(name))``. A name's key depends on the seed and
     the name only, never on which other names run or their order, so a study run on one object alone draws
     the same live scenes as that object's row of the full run."""
-    import zlib
-
     base = jax.random.PRNGKey(seed)
     return {n: jax.random.fold_in(base, zlib.crc32(str(n).encode()) & 0x7FFFFFFF) for n in names}
 

@@ -45,9 +45,10 @@ from arj.sim import gripper as _gr
 from arj.sim.scan import SCAN_MAX_DEPTH, default_scan_height, render_views
 from arj.explore.renderer import Renderer, _apply, coarse_spec, coarsen
 
-__all__ = ["POLICIES", "ExploreConfig", "ExploreResult", "GuidedState", "guided_direction", "guided_step",
-           "ViewFootprint", "view_footprint", "OracleResult", "straight_line_oracle", "in_view", "coverage_map", "coverage_direction",
-           "random_step", "scripted_path", "explore", "guided_explore", "guided_explorer", "renderer_factor", "camera_offset_xy"]
+__all__ = ["POLICIES", "GOALS", "ExploreConfig", "ExploreResult", "GuidedState", "guided_direction", "guided_step",
+           "ViewFootprint", "view_footprint", "in_view", "coverage_map", "coverage_direction", "OracleResult",
+           "straight_line_oracle", "random_step", "scripted_path", "explore", "guided_explore", "guided_explorer",
+           "renderer_factor", "camera_offset_xy"]
 
 POLICIES = ("guided", "random", "scripted")
 GOALS = ("centroid", "coverage")
@@ -65,8 +66,8 @@ class ExploreConfig(NamedTuple):
     of the expected unseen object mass) or ``"coverage"`` (head for the nearest camera position whose view
     would take in the most of it, ``coverage_direction``); coverage_slack: a position counts as "most" when it
     sees >= (1 - coverage_slack) of the best position's mass; coverage_fov: the central fraction of the
-    image a cell must fall in to count as seen by a candidate view (``view_footprint``); area_tolerance: stop at V(h_live) >=
-    (1 - area_tolerance) V(h_demo); stop_at_target: stop there (False: always use the whole budget, e.g. for
+    image a cell must fall in to count as seen by a candidate view (``view_footprint``); area_tolerance: stop
+    at V(h_live) >= (1 - area_tolerance) V(h_demo); stop_at_target: stop there (False: always use the whole budget, e.g. for
     plotting full curves); use_scan: run the steps as one ``lax.scan`` (else a Python loop over one jitted,
     vmapped step -- same numbers, ~8x faster with the renderer on XLA:CPU).
     """
@@ -146,11 +147,16 @@ class GuidedState(NamedTuple):
         return cls(jnp.zeros((int(size), 2), jnp.float32), jnp.int32(0))
 
 
-def camera_offset_xy(scene, yaw: float = 0.0, height: float = 0.5) -> np.ndarray:
-    """float64[2]: world (x, y) of the wrist camera minus the TCP's, gripper facing down at ``yaw`` (rad)."""
+def _camera_pose(scene, yaw: float, height: float) -> np.ndarray:
+    """float64[4, 4] world pose of the wrist camera, the TCP at (0, 0, ``height``) m facing down at ``yaw``."""
     c, s = math.cos(yaw), math.sin(yaw)
     T = np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, height], [0, 0, 0, 1.0]]) @ _gr.RX_PI
-    return (T @ scene.info.gripper.T_ee_cam_array())[:2, 3]
+    return T @ scene.info.gripper.T_ee_cam_array()
+
+
+def camera_offset_xy(scene, yaw: float = 0.0, height: float = 0.5) -> np.ndarray:
+    """float64[2]: world (x, y) of the wrist camera minus the TCP's, gripper facing down at ``yaw`` (rad)."""
+    return _camera_pose(scene, yaw, height)[:2, 3]
 
 
 def renderer_factor(spec: HeightmapSpec, shape) -> int:
@@ -161,6 +167,15 @@ def renderer_factor(spec: HeightmapSpec, shape) -> int:
         if -(-spec.rows // f) == rows and -(-spec.cols // f) == cols:
             return f
     raise ValueError(f"renderer grid {tuple(shape)} is no integer coarsening of the live grid {spec.shape}")
+
+
+def _unseen_weights(pred, seen, inside, pred_threshold: float, fallback_weight: float):
+    """``(obj bool[R, C], w float32[R, C])``: the unseen predicted object cells (``pred > pred_threshold``, not
+    seen, inside the workspace) and the guidance weights (1 on those, ``fallback_weight`` more on every unseen
+    workspace cell)."""
+    unseen = (~seen) & inside
+    obj = (pred > pred_threshold) & unseen
+    return obj, obj.astype(jnp.float32) + fallback_weight * unseen.astype(jnp.float32)
 
 
 def guided_direction(pred, seen, cam_xy, cspec: HeightmapSpec, inside, pred_threshold: float = 0.02,
@@ -176,9 +191,7 @@ def guided_direction(pred, seen, cam_xy, cspec: HeightmapSpec, inside, pred_thre
     (0 = the plain centroid; > 0 favours the nearer unseen parts); ``mass`` = the number of unseen predicted
     object cells."""
     x, y = cell_centers(cspec)
-    unseen = (~seen) & inside
-    obj = (pred > pred_threshold) & unseen
-    w = obj.astype(jnp.float32) + fallback_weight * unseen.astype(jnp.float32)
+    obj, w = _unseen_weights(pred, seen, inside, pred_threshold, fallback_weight)
     if distance_power:
         dist = jnp.sqrt((x[None, :] - cam_xy[0]) ** 2 + (y[:, None] - cam_xy[1]) ** 2)
         w = w / jnp.maximum(dist / 0.1, 0.05) ** distance_power
@@ -218,9 +231,7 @@ def view_footprint(scene, yaw: float, height: float, cspec: HeightmapSpec, fov_f
     candidates on a grid of ``cspec.pixel_size`` (m) over the reachable ground points."""
     if not 0.0 < float(fov_fraction) <= 1.0:
         raise ValueError(f"fov_fraction={fov_fraction!r}: expected a fraction in (0, 1]")
-    c, s = math.cos(yaw), math.sin(yaw)
-    T = np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, height], [0, 0, 0, 1.0]]) @ _gr.RX_PI
-    T = T @ scene.info.gripper.T_ee_cam_array()
+    T = _camera_pose(scene, yaw, height)
     R, cam_z = T[:3, :3], float(T[2, 3])
     if not (abs(R[2, 2] + 1.0) < 1e-6 and cam_z > 0):
         raise ValueError(f"yaw={yaw!r}, height={height!r}: the coverage goal needs a camera looking straight down "
@@ -265,7 +276,8 @@ def coverage_map(weight, z, fp: ViewFootprint, cspec: HeightmapSpec):
     """float32[Q1, Q2]: for every candidate camera position of ``fp`` (its ``q1`` x ``q2`` grid), the sum of
     ``weight`` float[R, C] over the cells (heights ``z`` float[R, C], m) its view would take in. Exact for any
     yaw and per-cell height: the in-view test splits into one test per camera axis, so the map is one
-    contraction ``sum_c I1[i, c] w[c] I2[j, c]`` (O(Q (Q1 + Q2) R C) multiply-adds, no [Q1, Q2, R, C] array)."""
+    contraction ``sum_c I1[i, c] w[c] I2[j, c]`` (Q1 Q2 R C multiply-adds as a matrix product; no
+    [Q1, Q2, R, C] array is formed)."""
     a1, a2, depth = _view_axes(fp, cspec, z)
     q1, q2 = jnp.asarray(fp.q1), jnp.asarray(fp.q2)
     u = (a1[None] - q1[:, None, None]) / depth[None]
@@ -289,9 +301,7 @@ def coverage_direction(pred, seen, cam_xy, cspec: HeightmapSpec, inside, fp: Vie
     the cell heights for the view test (table height 0 where nothing is predicted).
     Returns ``(direction float32[2] unit vector or 0, mass float32)``."""
     z = jnp.where(pred > pred_threshold, pred, 0.0)
-    unseen = (~seen) & inside
-    obj = (pred > pred_threshold) & unseen
-    w = (obj.astype(jnp.float32) + fallback_weight * unseen.astype(jnp.float32))
+    _, w = _unseen_weights(pred, seen, inside, pred_threshold, fallback_weight)
     w = w * (~in_view(fp, cspec, z, cam_xy)).astype(jnp.float32)
     cov = coverage_map(w, z, fp, cspec)
     q1, q2 = jnp.asarray(fp.q1), jnp.asarray(fp.q2)
@@ -387,8 +397,8 @@ def _fns(scene, cfg, spec, cspec, r_static, threshold):
     in_coarse = jnp.asarray(_inside(cspec, scene.info.bounds))
     n_ws = jnp.maximum(in_fine.sum(), 1)
     lo, hi = jnp.array([x0, y0], jnp.float32), jnp.array([x1, y1], jnp.float32)
-    fp = view_footprint(scene, cfg.yaw, height, cspec, cfg.coverage_fov) if (cfg.policy == "guided" and cfg.goal == "coverage") \
-        else None
+    coverage = cfg.policy == "guided" and cfg.goal == "coverage"
+    fp = view_footprint(scene, cfg.yaw, height, cspec, cfg.coverage_fov) if coverage else None
 
     def look(d, xy, hm):
         T = _gr.facing_down(xy[0], xy[1], height, cfg.yaw)
@@ -601,7 +611,7 @@ def straight_line_oracle(scene, data, spec: HeightmapSpec, v_demo, cfg: ExploreC
     reached = (first < np.iinfo(np.int32).max).any(0)
     best = np.where(reached, first.argmin(0), v_end.argmax(0))            # [K]
     pick = jnp.asarray(best)
-    stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *[r for r in runs])
+    stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *runs)
     chosen = jax.tree_util.tree_map(
         lambda a: a[pick, jnp.arange(K)] if a.ndim >= 2 else a[0], stacked)
     steps = np.where(reached, first[best, np.arange(K)], -1).astype(np.int32)
