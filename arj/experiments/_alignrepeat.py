@@ -16,7 +16,8 @@ from arj.imitation.demo import save_demo
 from arj.imitation.live import LiveConfig, LiveResult, align_and_repeat, record_demo
 from arj.progress import Progress
 
-__all__ = ["EXPLORERS", "pyplot_or_none", "run_object", "scene_records", "plot_alignment", "write_outputs"]
+__all__ = ["EXPLORERS", "pyplot_or_none", "run_object", "run_rows", "scene_records", "plot_alignment",
+           "write_outputs"]
 
 EXPLORERS = ("scan", "guided")  # live.explorer: the scripted scan, or the renderer-guided walk
 _warned = False
@@ -69,6 +70,33 @@ def run_object(object_name: str, task: str, n_scenes: int, key, cfg: LiveConfig,
     if renderer_info is not None:
         timing["renderer"] = renderer_info
     return result, {"timing": timing, "demo": demo, "scene": scene}
+
+
+def run_rows(config, names, task_of, desc: str, out: Path | None, progress: bool, measure, baselines) -> dict:
+    """The loop both align-and-repeat studies share: for each object or task name, ``run_object`` on the
+    study's scenes (keys by name, ``split_keys``), then one JSON-ready row: the study's own numbers
+    ``measure(result) -> dict``, the fields both studies report (refused, scenes, frames used, alignment time,
+    timing, explorer, per-scene records), the Figure 5.2 plot when ``config.figures``, and, when
+    ``config.baselines``, ``row["baselines"] = baselines(scene, demo, poses, live_cfg)`` -- the baselines on the
+    same live poses, demo and checks as the "Ours" row. ``config`` is a reach or oneshot study config;
+    ``task_of(name)`` the task run on that name. Returns ``{name: row}`` in the order of ``names``."""
+    keys = split_keys(config.seed, names)
+    live = config.live.to_live()
+    guided = config.guided if config.live.explorer == "guided" else None
+    rows = {}
+    with Progress(total=len(names), desc=desc, enabled=progress) as bar:
+        for name in names:
+            r, extra = run_object(name, task_of(name), config.scenes, keys[name], live, config.camera.gripper(),
+                                  config.yaw_range_deg, out, bar, guided)
+            rows[name] = {**measure(r), "refused": int(r.refused.sum()), "scenes": int(r.poses.shape[0]),
+                          "frames_used_mean": float(np.mean(r.frames_used)),
+                          "align_ms_per_scene": r.align_ms_per_scene, **extra["timing"],
+                          "explorer": config.live.explorer, "per_scene": scene_records(r)}
+            if out is not None and config.figures:
+                plot_alignment(out / f"alignment_{name}.png", name, extra["demo"], r, 0)
+            if config.baselines:
+                rows[name]["baselines"] = baselines(extra["scene"], extra["demo"], r.poses, live)
+    return rows
 
 
 def scene_records(r: LiveResult) -> list[dict]:

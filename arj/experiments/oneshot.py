@@ -30,10 +30,9 @@ from arj.baselines.c2f import C2FSettings
 from arj.baselines.study import ONESHOT_ROWS, oneshot_rows
 from arj.config import field, to_dict
 from arj.experiments._main import prepare_out_dir
-from arj.experiments._alignrepeat import plot_alignment, run_object, scene_records, split_keys, write_outputs
+from arj.experiments._alignrepeat import run_rows, write_outputs
 from arj.experiments._guided import GuidedSettings
-from arj.experiments.reach import CameraSettings, LiveSettings, guided_settings
-from arj.progress import Progress
+from arj.experiments.reach import CameraSettings, LiveSettings
 
 __all__ = ["OneshotConfig", "run", "THESIS_OURS", "THESIS_BASELINES", "ROW_LABELS", "format_table"]
 
@@ -88,29 +87,17 @@ def format_table(per_task: dict) -> str:
 def run(config: OneshotConfig, out_dir: str | Path | None = None, progress: bool = True) -> dict:
     """Run the one-shot study; returns (and writes to ``out_dir``) the results dict."""
     out = prepare_out_dir(config, out_dir)
-    keys = split_keys(config.seed, config.tasks)
-    live = config.live.to_live()
-    per_task = {}
-    with Progress(total=len(config.tasks), desc="oneshot", enabled=progress) as bar:
-        for name in config.tasks:
-            r, extra = run_object(name, name, config.scenes, keys[name], live, config.camera.gripper(),
-                                  config.yaw_range_deg, out, bar, guided_settings(config))
-            acted = ~r.refused
-            per_task[name] = {"successes": int(np.sum(r.success)), "failures": int(np.sum(acted & ~r.success)),
-                              "refused": int(r.refused.sum()), "scenes": int(r.poses.shape[0]),
-                              "align_pos_err_mm_mean": float(np.mean(r.align_pos_err_mm[acted])) if acted.any() else None,
-                              "align_yaw_err_deg_mean": float(np.mean(r.align_yaw_err_deg[acted])) if acted.any() else None,
-                              "frames_used_mean": float(np.mean(r.frames_used)),
-                              "align_ms_per_scene": r.align_ms_per_scene, **extra["timing"],
-                              "explorer": config.live.explorer,
-                              "per_scene": scene_records(r)}
-            if out is not None and config.figures:
-                plot_alignment(out / f"alignment_{name}.png", name, extra["demo"], r, 0)
-            if config.baselines:
-                # the same live poses, demo and success checks as the "Ours" row above
-                scene = extra["scene"]
-                per_task[name]["baselines"] = oneshot_rows(scene, extra["demo"], r.poses, config.baselines,
-                                                           config.c2f, live, out, progress)
+
+    def measure(r):
+        acted = ~r.refused
+        return {"successes": int(np.sum(r.success)), "failures": int(np.sum(acted & ~r.success)),
+                "align_pos_err_mm_mean": float(np.mean(r.align_pos_err_mm[acted])) if acted.any() else None,
+                "align_yaw_err_deg_mean": float(np.mean(r.align_yaw_err_deg[acted])) if acted.any() else None}
+
+    def baselines(scene, demo, poses, live):
+        return oneshot_rows(scene, demo, poses, config.baselines, config.c2f, live, out, progress)
+
+    per_task = run_rows(config, config.tasks, lambda name: name, "oneshot", out, progress, measure, baselines)
     table = format_table(per_task)
     results = {"study": "oneshot", "table": table, "tasks": per_task, "thesis_ours": THESIS_OURS,
                "thesis_baselines": {r: THESIS_BASELINES[r] for r in config.baselines}, "config": to_dict(config)}

@@ -31,9 +31,8 @@ from arj.baselines.study import REACH_ROWS, reach_rows
 from arj.config import field, to_dict
 from arj.experiments._guided import GuidedSettings
 from arj.experiments._main import prepare_out_dir
-from arj.experiments._alignrepeat import EXPLORERS, plot_alignment, run_object, scene_records, split_keys, write_outputs
+from arj.experiments._alignrepeat import EXPLORERS, run_rows, write_outputs
 from arj.imitation.live import LiveConfig
-from arj.progress import Progress
 
 __all__ = ["ReachConfig", "run", "THESIS_OURS", "THESIS_BASELINES", "ROW_LABELS", "format_table"]
 
@@ -103,11 +102,6 @@ class ReachConfig:
     guided: GuidedSettings = dataclasses.field(default_factory=GuidedSettings)
 
 
-def guided_settings(config) -> GuidedSettings | None:
-    """``config.guided`` when the study explores with the guided walk (``live.explorer = "guided"``), else None."""
-    return config.guided if config.live.explorer == "guided" else None
-
-
 def _stats(x: np.ndarray) -> tuple[float, float]:
     return (float(np.mean(x)), float(np.std(x))) if x.size else (float("nan"), float("nan"))
 
@@ -162,29 +156,17 @@ def format_table(per_object: dict) -> str:
 def run(config: ReachConfig, out_dir: str | Path | None = None, progress: bool = True) -> dict:
     """Run the reach study; returns (and writes to ``out_dir``) the results dict."""
     out = prepare_out_dir(config, out_dir)
-    keys = split_keys(config.seed, config.objects)
-    live = config.live.to_live()
-    per_object = {}
-    with Progress(total=len(config.objects), desc="reach", enabled=progress) as bar:
-        for name in config.objects:
-            r, extra = run_object(name, "reach", config.scenes, keys[name], live, config.camera.gripper(),
-                                  config.yaw_range_deg, out, bar, guided_settings(config))
-            acted = ~r.refused
-            pm, ps = _stats(r.pos_err_mm[acted])
-            ym, ys = _stats(r.yaw_err_deg[acted])
-            per_object[name] = {"pos_err_mm_mean": pm, "pos_err_mm_std": ps, "yaw_err_deg_mean": ym,
-                                "yaw_err_deg_std": ys, "refused": int(r.refused.sum()), "scenes": int(r.poses.shape[0]),
-                                "frames_used_mean": float(np.mean(r.frames_used)),
-                                "align_ms_per_scene": r.align_ms_per_scene, **extra["timing"],
-                                "explorer": config.live.explorer,
-                                "per_scene": scene_records(r)}
-            if out is not None and config.figures:
-                plot_alignment(out / f"alignment_{name}.png", name, extra["demo"], r, 0)
-            if config.baselines:
-                # the same live poses, demo and error measure as the "Ours" row above
-                scene = extra["scene"]
-                per_object[name]["baselines"] = reach_rows(scene, extra["demo"], r.poses, config.baselines,
-                                                           config.bc, config.c2f, live, out, progress)
+
+    def measure(r):
+        acted = ~r.refused
+        pm, ps = _stats(r.pos_err_mm[acted])
+        ym, ys = _stats(r.yaw_err_deg[acted])
+        return {"pos_err_mm_mean": pm, "pos_err_mm_std": ps, "yaw_err_deg_mean": ym, "yaw_err_deg_std": ys}
+
+    def baselines(scene, demo, poses, live):
+        return reach_rows(scene, demo, poses, config.baselines, config.bc, config.c2f, live, out, progress)
+
+    per_object = run_rows(config, config.objects, lambda name: "reach", "reach", out, progress, measure, baselines)
     table = format_table(per_object)
     results = {"study": "reach", "table": table, "objects": per_object, "thesis_ours": THESIS_OURS,
                "thesis_baselines": {r: THESIS_BASELINES[r] for r in config.baselines}, "config": to_dict(config)}
