@@ -59,6 +59,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from arj import parallel as _par
 from arj.config import ConfigError, dumps_toml, from_dict, load_config, to_dict
 from arj.io import atomic_write_bytes, atomic_write_text, read_jsonl
 from arj.progress import Progress
@@ -329,48 +330,21 @@ def use_cpu_devices(n: int) -> None:
 
 
 def select_devices(devices=None) -> list:
-    """``None``: every device (``jax.devices()``, all hosts); an int K: the first K; or a list of devices."""
-    import jax
-
-    alld = jax.devices()
-    if devices is None:
-        return list(alld)
-    if isinstance(devices, int) and not isinstance(devices, bool):
-        if not 1 <= devices <= len(alld):
-            raise ConfigError(f"devices={devices}: expected 1..{len(alld)} (this process sees {len(alld)} "
-                              f"{alld[0].platform} device(s))")
-        return list(alld[:devices])
-    devices = list(devices)
-    if not devices:
-        raise ConfigError("devices: expected at least one device")
-    return devices
+    """``None``: every device (``jax.devices()``, all hosts); an int K: the first K; or a list of devices
+    (``arj.parallel.select_devices``)."""
+    return _par.select_devices(devices)
 
 
 def make_mesh(devices=None):
     """A 1-D ``jax.sharding.Mesh`` with axis ``"runs"`` over ``select_devices(devices)``."""
-    from jax.sharding import Mesh
-
-    return Mesh(np.asarray(select_devices(devices), dtype=object).reshape(-1), ("runs",))
+    return _par.make_mesh(devices, "runs")
 
 
 def shard_runs(mesh) -> Callable:
     """``put(tree) -> tree``: places every array of ``tree`` (leading run axis R, R divisible by the mesh
-    size) with ``NamedSharding(mesh, P("runs"))``, so each device holds R / n_devices runs. Built with
-    ``jax.make_array_from_callback`` (every process holds the whole host array and places its own shards),
-    so it works in multi-host jobs too."""
-    import jax
-    from jax.sharding import NamedSharding, PartitionSpec as P
-
-    sharding = NamedSharding(mesh, P("runs"))
-    n = mesh.devices.size
-
-    def one(x):
-        x = np.asarray(x)
-        if x.ndim == 0 or x.shape[0] % n:
-            raise ValueError(f"shard_runs: leading axis of shape {x.shape} is not divisible by {n} devices")
-        return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
-
-    return lambda tree: jax.tree_util.tree_map(one, tree)
+    size) with ``NamedSharding(mesh, P("runs"))``, so each device holds R / n_devices runs; works in
+    multi-host jobs too (``arj.parallel.shard_leading``)."""
+    return _par.shard_leading(mesh)
 
 
 # ----------------------------------------------------------------------------------------------- running

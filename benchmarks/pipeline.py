@@ -8,7 +8,11 @@ run once to compile, then ``--repeats`` times; the median is reported. The basel
 scene at a time (a Python loop over K calls of the batch-of-1 program), timed in the same process.
 
     python benchmarks/pipeline.py [--object mug] [--scenes 25] [--repeats 3] [--explorer guided|scan]
-                                  [--no-loop-baseline]
+                                  [--no-loop-baseline] [--devices N]
+
+``--devices N`` lays the scenes over N devices (``LiveConfig.devices``; 0 = all, e.g. every GPU of the host;
+1 = one device, the default): with N > 1 the same row is also timed on one device in the same process and
+``speedup_vs_1_device`` is reported.
 
 Prints one JSON object last: device, object, scenes, compile_s, row_s (median), row_s_all, per_scene_ms,
 loop_row_s (the one-by-one baseline, when measured), speedup_vs_loop, pos_err_mm_mean, yaw_err_deg_mean.
@@ -37,6 +41,7 @@ def main(argv=None):
     p.add_argument("--height", type=int, default=180)
     p.add_argument("--explorer", choices=("guided", "scan"), default="guided")
     p.add_argument("--no-loop-baseline", action="store_true", help="skip the one-scene-at-a-time baseline")
+    p.add_argument("--devices", type=int, default=1, help="devices the scenes are laid out over (0 = all)")
     args = p.parse_args(argv)
     enable_compilation_cache()
     import jax
@@ -45,7 +50,7 @@ def main(argv=None):
     from arj import sim
     from arj.imitation.live import LiveConfig, align_and_repeat, record_demo
 
-    cfg = LiveConfig()
+    cfg = LiveConfig(devices=args.devices)
     scene = sim.make_scene(args.object, gripper=sim.GripperConfig(width=args.width, height=args.height))
     demo, _ = record_demo(scene, "reach", cfg)
     poses = sim.sample_live_poses(jax.random.PRNGKey(0), args.scenes, args.object)
@@ -64,13 +69,25 @@ def main(argv=None):
         r = align_and_repeat(scene, demo, poses, "reach", cfg, explorer=explorer)
         times.append(time.perf_counter() - t0)
     row_s = statistics.median(times)
-    out = {"device": jax.devices()[0].device_kind, "object": args.object, "scenes": args.scenes,
+    out = {"device": jax.devices()[0].device_kind, "devices": cfg.devices or jax.device_count(),
+           "object": args.object, "scenes": args.scenes,
            "explorer": args.explorer, "renderer_s": renderer_s, "frames_used_mean": float(np.mean(r.frames_used)),
            "camera": [args.width, args.height], "compile_s": round(compile_s, 2), "row_s": round(row_s, 3),
            "row_s_all": [round(t, 3) for t in times], "per_scene_ms": round(1000 * row_s / args.scenes, 2),
            "pos_err_mm_mean": float(np.mean(r.pos_err_mm[~r.refused])),
            "yaw_err_deg_mean": float(np.mean(r.yaw_err_deg[~r.refused])), "refused": int(r.refused.sum()),
            "align_ms_per_scene": round(r.align_ms_per_scene, 3), "load_avg_1m": os.getloadavg()[0]}
+    if (cfg.devices or jax.device_count()) > 1:  # the same row on one device, same process
+        one = cfg._replace(devices=1)
+        align_and_repeat(scene, demo, poses, "reach", one, explorer=explorer)
+        t1 = []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            r1 = align_and_repeat(scene, demo, poses, "reach", one, explorer=explorer)
+            t1.append(time.perf_counter() - t0)
+        out["row_s_1_device"] = round(statistics.median(t1), 3)
+        out["speedup_vs_1_device"] = round(out["row_s_1_device"] / row_s, 2)
+        out["max_pos_err_diff_mm_vs_1_device"] = float(np.max(np.abs(r1.pos_err_mm - r.pos_err_mm)))
     if not args.no_loop_baseline:
         align_and_repeat(scene, demo, poses[:1], "reach", cfg, explorer=explorer)  # compile the batch-of-1 program
         t0 = time.perf_counter()

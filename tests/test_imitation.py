@@ -147,3 +147,63 @@ def test_reach_study_results_layout(tmp_path):
     assert o["pos_err_mm_mean"] < 3.0
     assert (tmp_path / "demo_mug.npz").exists() and (tmp_path / "table_5_1.txt").exists()
     assert res["objects"]["mug"]["refused"] == o["refused"]
+
+
+_SHARDED_SCRIPT = r'''
+import sys
+import jax
+import numpy as np
+from arj import sim
+from arj.jaxcache import enable_compilation_cache
+from arj.imitation.live import LiveConfig, align_and_repeat, record_demo
+
+enable_compilation_cache()
+assert jax.device_count() == 2, jax.devices()
+scene = sim.make_scene("mug", gripper=sim.GripperConfig(width=64, height=36))
+live = LiveConfig(pixel_size=0.004)
+demo, _ = record_demo(scene, "reach", live)
+poses = sim.sample_live_poses(jax.random.PRNGKey(5), 3, "mug")   # 3 scenes: padded to 4 over 2 devices
+one = align_and_repeat(scene, demo, poses, "reach", live)
+two = align_and_repeat(scene, demo, poses, "reach", live._replace(devices=0))
+np.savez(sys.argv[1], **{f"one_{k}": v for k, v in one._asdict().items() if isinstance(v, np.ndarray)},
+         **{f"two_{k}": v for k, v in two._asdict().items() if isinstance(v, np.ndarray)})
+'''
+
+
+def test_live_scenes_over_two_devices_match_one(tmp_path):
+    """``LiveConfig.devices=0`` lays the K live scenes over every device (2 forced CPU devices here; K = 3 is
+    padded to 4): the explored maps and the alignments equal those of one device exactly; the replayed pose
+    errors agree to float32 physics noise (changing K alone on one device moves them by ~0.02 mm)."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    script = tmp_path / "sharded.py"
+    script.write_text(_SHARDED_SCRIPT)
+    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(root),
+               XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    out = tmp_path / "r.npz"
+    proc = subprocess.run([sys.executable, str(script), str(out)], capture_output=True, text=True, timeout=600,
+                          env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    r = np.load(out, allow_pickle=False)
+    assert r["two_poses"].shape == (3, 3) and r["two_h_live"].shape == r["one_h_live"].shape
+    np.testing.assert_array_equal(r["two_h_live"], r["one_h_live"])
+    np.testing.assert_array_equal(r["two_T"], r["one_T"])
+    np.testing.assert_array_equal(r["two_refused"], r["one_refused"])
+    np.testing.assert_allclose(r["two_pos_err_mm"], r["one_pos_err_mm"], atol=0.1)
+    np.testing.assert_allclose(r["two_yaw_err_deg"], r["one_yaw_err_deg"], atol=0.05)
+    assert r["one_pos_err_mm"].max() < 5.0
+
+
+def test_live_devices_rejects_bad_counts(mug_reach):
+    scene, demo, _ = mug_reach
+    poses = np.zeros((1, 3), np.float32)
+    with pytest.raises(ValueError, match="devices"):
+        align_and_repeat(scene, demo, poses, "reach", LIVE._replace(devices=-1))
+    with pytest.raises(ValueError, match="devices"):
+        align_and_repeat(scene, demo, poses, "reach", LIVE._replace(devices=jax.device_count() + 1))
+    with pytest.raises(ValueError, match="poses.shape"):
+        align_and_repeat(scene, demo, np.zeros((2, 2), np.float32), "reach", LIVE)

@@ -67,11 +67,13 @@ class LiveSettings:
     explorer: str = field("guided", choices=EXPLORERS, help="guided: the renderer-guided walk (settings in "
                                                             "[guided]); scan: the scripted scan")
     look_again: bool = field(True, help="unsure after the walk: fuse the scripted scan and align again")
+    devices: int = field(1, ge=0, help="devices the live scenes are laid out over (jax.sharding): 1 = the "
+                                       "default device, 0 = all")
 
     def to_live(self) -> LiveConfig:
         return LiveConfig(area_tolerance=self.area_tolerance, min_confidence=self.min_confidence,
                           border_cells=self.border_cells, move_steps=self.move_steps, pixel_size=self.pixel_size,
-                          map_margin=self.map_margin, look_again=bool(self.look_again))
+                          map_margin=self.map_margin, look_again=bool(self.look_again), devices=int(self.devices))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from arj import parallel
 from arj.align import AlignBank, align_batch, make_align_bank
 from arj.geometry import (HeightmapSpec, empty_heightmap, fuse_heightmap, invert, merge_heightmaps, object_area,
                           object_mask, se3_log)
@@ -58,6 +59,10 @@ class LiveConfig(NamedTuple):
       fuse the scripted scan into that scene's ``h_live`` and align it again before refusing (the walk stops
       on V(h_live), which can be reached before the object's small asymmetric parts -- the drawer's handles --
       are seen well enough to tell it from its flip).
+    devices: how many devices the K scenes are laid out over (``arj.parallel``: 1 = the default device, as
+      before; 0 = every device ``jax.devices()`` lists, all hosts of a ``jax.distributed`` job; K = the first
+      K). K is padded to a multiple of the device count by repeating the last scene, whose copies are dropped
+      from the result.
     """
 
     area_tolerance: float = 0.05
@@ -69,6 +74,7 @@ class LiveConfig(NamedTuple):
     map_margin: float = 0.03
     pixel_size: float = 0.002
     look_again: bool = True
+    devices: int = 1
 
 
 class DemoCheck(NamedTuple):
@@ -279,6 +285,20 @@ def _look_again(scene, data, demo, abank, cfg: LiveConfig, walked: bool, hm, al,
     return hm, al, used, v_live, again
 
 
+def _layout(poses: np.ndarray, devices: int):
+    """``(put, poses)``: for ``devices`` = 1 the identity and ``poses`` as given; else ``poses`` padded to a
+    multiple of the device count and ``put`` laying a batched pytree's leading axis over those devices."""
+    if isinstance(devices, bool) or not isinstance(devices, (int, np.integer)) or devices < 0:
+        raise ValueError(f"LiveConfig.devices={devices!r}: expected 0 (every device) or a device count >= 1")
+    if int(devices) == 1:
+        return (lambda tree: tree), poses
+    mesh = parallel.make_mesh(int(devices), "scenes")
+    n = int(mesh.devices.size)
+    if n == 1:
+        return (lambda tree: tree), poses
+    return parallel.shard_leading(mesh), parallel.pad_leading(poses, parallel.padded_size(poses.shape[0], n))
+
+
 def align_and_repeat(scene, demo: Demo, poses, task: str, cfg: LiveConfig = LiveConfig(),
                      abank: AlignBank | None = None, explore_poses=None, explorer=None) -> LiveResult:
     """The live phase in K scenes at once (see the module docstring).
@@ -298,8 +318,12 @@ def align_and_repeat(scene, demo: Demo, poses, task: str, cfg: LiveConfig = Live
     """
     if explorer is not None and explore_poses is not None:
         raise ValueError("explore_poses and explorer are both given: expected at most one of them")
-    poses = jnp.asarray(poses, jnp.float32)
-    data = sim.live_data(scene, poses)
+    poses = np.asarray(poses, np.float32)
+    if poses.ndim != 2 or poses.shape[1] != 3 or poses.shape[0] < 1:
+        raise ValueError(f"poses.shape={poses.shape}: expected (K, 3) live object poses (x, y, yaw), K >= 1")
+    K = poses.shape[0]
+    put, poses = _layout(poses, cfg.devices)
+    data = put(sim.live_data(scene, jnp.asarray(poses)))
     if abank is None:
         abank = make_align_bank(demo.h_demo, demo.spec, threshold=demo.object_threshold)
     if explorer is None:
@@ -319,17 +343,19 @@ def align_and_repeat(scene, demo: Demo, poses, task: str, cfg: LiveConfig = Live
     X = jnp.asarray(demo.X_demo_start, jnp.float32)
     T_start = al.T @ X
     # true target of the alignment: the true object motion applied to the demo start pose
-    T_obj_demo = sim.object_T(scene, scene.data0)
+    T_obj_demo = np.asarray(sim.object_T(scene, scene.data0))  # host copy: data may span devices
     T_true = jax.vmap(lambda d: sim.object_T(scene, d))(data) @ invert(T_obj_demo)
     a_pos, a_yaw = _pose_error(T_start, T_true @ X)
     # refused scenes do not act: they get their own start pose as target and the outcome is masked
     T_start = jnp.where(refused[:, None, None], jax.vmap(lambda d: sim.ee_pose(scene, d))(data), T_start)
     ok, pos, yaw = _check_outcome(scene, task, data, T_start, demo.actions, cfg)
     refused = np.asarray(refused)
-    return LiveResult(poses=np.asarray(poses), refused=refused, success=ok & ~refused, pos_err_mm=pos,
-                      yaw_err_deg=yaw, align_pos_err_mm=np.asarray(a_pos), align_yaw_err_deg=np.asarray(a_yaw),
-                      frames_used=np.asarray(used), v_live=np.asarray(v_live),
-                      confidence=np.asarray(al.confidence), score=np.asarray(al.score),
-                      dyaw_deg=np.asarray(al.dyaw_deg), T=np.asarray(al.T), scores=np.asarray(al.scores),
-                      angles_deg=np.asarray(al.angles_deg[0]), h_live=np.asarray(hm.height),
-                      align_ms_per_scene=float(align_ms), looked_again=np.asarray(again))
+    k = slice(0, K)  # drop the padding scenes of a multi-device layout
+    return LiveResult(poses=poses[k], refused=refused[k], success=np.asarray(ok & ~refused)[k],
+                      pos_err_mm=np.asarray(pos)[k], yaw_err_deg=np.asarray(yaw)[k],
+                      align_pos_err_mm=np.asarray(a_pos)[k], align_yaw_err_deg=np.asarray(a_yaw)[k],
+                      frames_used=np.asarray(used)[k], v_live=np.asarray(v_live)[k],
+                      confidence=np.asarray(al.confidence)[k], score=np.asarray(al.score)[k],
+                      dyaw_deg=np.asarray(al.dyaw_deg)[k], T=np.asarray(al.T)[k], scores=np.asarray(al.scores)[k],
+                      angles_deg=np.asarray(al.angles_deg[0]), h_live=np.asarray(hm.height)[k],
+                      align_ms_per_scene=float(align_ms), looked_again=np.asarray(again)[k])

@@ -1,0 +1,86 @@
+"""Batch axes over several devices, through ``jax.sharding`` (layer 0: no arj imports above ``arj.config``).
+
+arj scales past one device with JAX itself: a batch of independent items (sweep runs, live scenes) is laid
+out along its leading axis over a 1-D ``Mesh`` with ``NamedSharding(mesh, P(axis))``, and the jitted, vmapped
+programs that consume it are partitioned by XLA. The same code runs on one CPU, on every local GPU, or in a
+multi-host job started with ``jax.distributed.initialize()`` (``jax.devices()`` then spans all hosts and
+each process places its own shards). ``--xla_force_host_platform_device_count=N`` splits a CPU into N
+devices, which is how the tests check that N devices give the numbers of one.
+
+Not in DESIGN.md's layer table: these helpers were ``arj.sweep``'s (layer 4) until the live phase
+(``arj.imitation``, layer 3) needed them too; a lower layer may not import a higher one, so they moved here.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+from arj.config import ConfigError
+
+__all__ = ["select_devices", "make_mesh", "shard_leading", "pad_leading", "padded_size"]
+
+
+def select_devices(devices=None) -> list:
+    """``None`` or 0: every device (``jax.devices()``, all hosts); an int K >= 1: the first K; or a list of
+    devices. ``ConfigError`` (a ``ValueError``) for a count this process cannot serve."""
+    import jax
+
+    alld = jax.devices()
+    if devices is None or (isinstance(devices, int) and not isinstance(devices, bool) and devices == 0):
+        return list(alld)
+    if isinstance(devices, int) and not isinstance(devices, bool):
+        if not 1 <= devices <= len(alld):
+            raise ConfigError(f"devices={devices}: expected 1..{len(alld)}, or 0 for all (this process sees "
+                              f"{len(alld)} {alld[0].platform} device(s))")
+        return list(alld[:devices])
+    devices = list(devices)
+    if not devices:
+        raise ConfigError("devices: expected at least one device")
+    return devices
+
+
+def make_mesh(devices=None, axis: str = "batch"):
+    """A 1-D ``jax.sharding.Mesh`` with axis name ``axis`` over ``select_devices(devices)``."""
+    from jax.sharding import Mesh
+
+    return Mesh(np.asarray(select_devices(devices), dtype=object).reshape(-1), (axis,))
+
+
+def shard_leading(mesh) -> Callable:
+    """``put(tree) -> tree``: places every array of ``tree`` (leading axis B, B divisible by the mesh size)
+    with ``NamedSharding(mesh, P(mesh.axis_names[0]))``, so each device holds B / n_devices items. Built with
+    ``jax.make_array_from_callback`` from the host value (every process holds the whole array and places its
+    own shards), so it works in multi-host jobs too. ``ValueError`` when B is not divisible (``pad_leading``)."""
+    import jax
+    from jax.sharding import NamedSharding, PartitionSpec as P
+
+    sharding = NamedSharding(mesh, P(mesh.axis_names[0]))
+    n = mesh.devices.size
+
+    def one(x):
+        x = np.asarray(x)
+        if x.ndim == 0 or x.shape[0] % n:
+            raise ValueError(f"leading axis of shape {x.shape} is not divisible by {n} devices: pad it first "
+                             "(arj.parallel.pad_leading)")
+        return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
+
+    return lambda tree: jax.tree_util.tree_map(one, tree)
+
+
+def padded_size(n_items: int, n_devices: int) -> int:
+    """The smallest multiple of ``n_devices`` >= ``n_items`` (both >= 1)."""
+    if n_items < 1 or n_devices < 1:
+        raise ValueError(f"n_items={n_items!r}, n_devices={n_devices!r}: expected both >= 1")
+    return -(-int(n_items) // int(n_devices)) * int(n_devices)
+
+
+def pad_leading(x, size: int) -> np.ndarray:
+    """numpy ``x`` [B, ...] padded to [size, ...] by repeating its last item (``size`` >= B >= 1); the padded
+    items are computed and dropped, so they never change a real item's result."""
+    x = np.asarray(x)
+    if x.ndim == 0 or x.shape[0] < 1 or size < x.shape[0]:
+        raise ValueError(f"x.shape={x.shape}, size={size!r}: expected a leading axis of 1..size items")
+    if size == x.shape[0]:
+        return x
+    return np.concatenate([x, np.repeat(x[-1:], size - x.shape[0], axis=0)], axis=0)
