@@ -155,13 +155,14 @@ import jax
 import numpy as np
 from arj import sim
 from arj.jaxcache import enable_compilation_cache
-from arj.imitation.live import LiveConfig, align_and_repeat, record_demo
+from arj.imitation.demo import load_demo
+from arj.imitation.live import LiveConfig, align_and_repeat
 
 enable_compilation_cache()
 assert jax.device_count() == 2, jax.devices()
-scene = sim.make_scene("mug", gripper=sim.GripperConfig(width=64, height=36))
+scene = sim.make_scene("mug", gripper=sim.GripperConfig(width=128, height=72))   # as SMALL_CAM
 live = LiveConfig(pixel_size=0.004)
-demo, _ = record_demo(scene, "reach", live)
+demo = load_demo(sys.argv[2])                    # the mug_reach fixture's demo
 poses = sim.sample_live_poses(jax.random.PRNGKey(5), 3, "mug")   # 3 scenes: padded to 4 over 2 devices
 one = align_and_repeat(scene, demo, poses, "reach", live)
 two = align_and_repeat(scene, demo, poses, "reach", live._replace(devices=0))
@@ -170,7 +171,7 @@ np.savez(sys.argv[1], **{f"one_{k}": v for k, v in one._asdict().items() if isin
 '''
 
 
-def test_live_scenes_over_two_devices_match_one(tmp_path):
+def test_live_scenes_over_two_devices_match_one(tmp_path, mug_reach):
     """``LiveConfig.devices=0`` lays the K live scenes over every device (2 forced CPU devices here; K = 3 is
     padded to 4): the explored maps and the alignments equal those of one device exactly; the replayed pose
     errors agree to float32 physics noise (changing K alone on one device moves them by ~0.02 mm)."""
@@ -184,9 +185,12 @@ def test_live_scenes_over_two_devices_match_one(tmp_path):
     script.write_text(_SHARDED_SCRIPT)
     env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(root),
                XLA_FLAGS="--xla_force_host_platform_device_count=2")
-    out = tmp_path / "r.npz"
-    proc = subprocess.run([sys.executable, str(script), str(out)], capture_output=True, text=True, timeout=600,
-                          env=env)
+    from arj.imitation.demo import save_demo
+
+    out, demo_path = tmp_path / "r.npz", tmp_path / "demo.npz"
+    save_demo(demo_path, mug_reach[1])
+    proc = subprocess.run([sys.executable, str(script), str(out), str(demo_path)], capture_output=True, text=True,
+                          timeout=600, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
     r = np.load(out, allow_pickle=False)
     assert r["two_poses"].shape == (3, 3) and r["two_h_live"].shape == r["one_h_live"].shape
@@ -198,8 +202,8 @@ def test_live_scenes_over_two_devices_match_one(tmp_path):
     assert r["one_pos_err_mm"].max() < 5.0
 
 
-def test_live_devices_rejects_bad_counts(mug_reach):
-    scene, demo, _ = mug_reach
+def test_live_devices_rejects_bad_counts():
+    scene = demo = None  # the arguments are checked before the scene or the demo is used
     poses = np.zeros((1, 3), np.float32)
     with pytest.raises(ValueError, match="devices"):
         align_and_repeat(scene, demo, poses, "reach", LIVE._replace(devices=-1))

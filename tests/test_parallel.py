@@ -1,0 +1,46 @@
+"""arj.parallel on this process' devices (one CPU device in the suite; the multi-device checks run in
+subprocesses with forced host devices: tests/test_sweep.py and tests/test_imitation.py)."""
+import jax
+import numpy as np
+import pytest
+
+from arj import parallel
+from arj.config import ConfigError
+
+
+def test_padded_size_and_pad_leading():
+    assert [parallel.padded_size(k, 4) for k in (1, 3, 4, 5, 8)] == [4, 4, 4, 8, 8]
+    x = np.arange(6, dtype=np.float32).reshape(3, 2)
+    p = parallel.pad_leading(x, 5)
+    assert p.shape == (5, 2)
+    np.testing.assert_array_equal(p[:3], x)
+    np.testing.assert_array_equal(p[3:], np.repeat(x[-1:], 2, 0))
+    np.testing.assert_array_equal(parallel.pad_leading(x, 3), x)
+    with pytest.raises(ValueError, match="size"):
+        parallel.pad_leading(x, 2)
+    with pytest.raises(ValueError, match="n_items"):
+        parallel.padded_size(0, 2)
+
+
+def test_select_devices_and_mesh():
+    n = jax.device_count()
+    assert len(parallel.select_devices()) == n and len(parallel.select_devices(0)) == n
+    assert len(parallel.select_devices(1)) == 1
+    with pytest.raises(ConfigError, match=f"devices={n + 1}: expected 1..{n}"):
+        parallel.select_devices(n + 1)
+    mesh = parallel.make_mesh(1, "scenes")
+    assert mesh.axis_names == ("scenes",) and mesh.devices.size == 1
+
+
+def test_shard_leading_places_and_checks():
+    mesh = parallel.make_mesh(None, "batch")
+    n = mesh.devices.size
+    tree = {"a": np.arange(2 * n, dtype=np.float32), "b": np.ones((2 * n, 3), np.int32)}
+    out = parallel.shard_leading(mesh)(tree)
+    np.testing.assert_array_equal(np.asarray(out["a"]), tree["a"])
+    assert out["b"].sharding.spec == jax.sharding.PartitionSpec("batch")
+    if n > 1:
+        with pytest.raises(ValueError, match="divisible"):
+            parallel.shard_leading(mesh)(np.zeros(n + 1))
+    with pytest.raises(ValueError, match="divisible"):
+        parallel.shard_leading(mesh)(np.float32(1.0))
