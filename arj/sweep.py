@@ -330,7 +330,7 @@ def use_cpu_devices(n: int) -> None:
 
 
 def select_devices(devices=None) -> list:
-    """``None``: every device (``jax.devices()``, all hosts); an int K: the first K; or a list of devices
+    """``None`` or 0: every device (``jax.devices()``, all hosts); an int K: the first K; or a list of devices
     (``arj.parallel.select_devices``)."""
     return _par.select_devices(devices)
 

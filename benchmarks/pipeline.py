@@ -69,7 +69,8 @@ def main(argv=None):
         r = align_and_repeat(scene, demo, poses, "reach", cfg, explorer=explorer)
         times.append(time.perf_counter() - t0)
     row_s = statistics.median(times)
-    out = {"device": jax.devices()[0].device_kind, "devices": cfg.devices or jax.device_count(),
+    n_dev = cfg.devices or jax.device_count()
+    out = {"device": jax.devices()[0].device_kind, "devices": n_dev,
            "object": args.object, "scenes": args.scenes,
            "explorer": args.explorer, "renderer_s": renderer_s, "frames_used_mean": float(np.mean(r.frames_used)),
            "camera": [args.width, args.height], "compile_s": round(compile_s, 2), "row_s": round(row_s, 3),
@@ -77,7 +78,7 @@ def main(argv=None):
            "pos_err_mm_mean": float(np.mean(r.pos_err_mm[~r.refused])),
            "yaw_err_deg_mean": float(np.mean(r.yaw_err_deg[~r.refused])), "refused": int(r.refused.sum()),
            "align_ms_per_scene": round(r.align_ms_per_scene, 3), "load_avg_1m": os.getloadavg()[0]}
-    if (cfg.devices or jax.device_count()) > 1:  # the same row on one device, same process
+    if n_dev > 1:  # the same row on one device, same process
         one = cfg._replace(devices=1)
         align_and_repeat(scene, demo, poses, "reach", one, explorer=explorer)
         t1 = []

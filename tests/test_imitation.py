@@ -180,13 +180,13 @@ def test_live_scenes_over_two_devices_match_one(tmp_path, mug_reach):
     import sys
     from pathlib import Path
 
+    from arj.imitation.demo import save_demo
+
     root = Path(__file__).resolve().parent.parent
     script = tmp_path / "sharded.py"
     script.write_text(_SHARDED_SCRIPT)
     env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(root),
                XLA_FLAGS="--xla_force_host_platform_device_count=2")
-    from arj.imitation.demo import save_demo
-
     out, demo_path = tmp_path / "r.npz", tmp_path / "demo.npz"
     save_demo(demo_path, mug_reach[1])
     proc = subprocess.run([sys.executable, str(script), str(out), str(demo_path)], capture_output=True, text=True,

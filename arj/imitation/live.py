@@ -350,12 +350,13 @@ def align_and_repeat(scene, demo: Demo, poses, task: str, cfg: LiveConfig = Live
     T_start = jnp.where(refused[:, None, None], jax.vmap(lambda d: sim.ee_pose(scene, d))(data), T_start)
     ok, pos, yaw = _check_outcome(scene, task, data, T_start, demo.actions, cfg)
     refused = np.asarray(refused)
-    k = slice(0, K)  # drop the padding scenes of a multi-device layout
-    return LiveResult(poses=poses[k], refused=refused[k], success=np.asarray(ok & ~refused)[k],
-                      pos_err_mm=np.asarray(pos)[k], yaw_err_deg=np.asarray(yaw)[k],
-                      align_pos_err_mm=np.asarray(a_pos)[k], align_yaw_err_deg=np.asarray(a_yaw)[k],
-                      frames_used=np.asarray(used)[k], v_live=np.asarray(v_live)[k],
-                      confidence=np.asarray(al.confidence)[k], score=np.asarray(al.score)[k],
-                      dyaw_deg=np.asarray(al.dyaw_deg)[k], T=np.asarray(al.T)[k], scores=np.asarray(al.scores)[k],
-                      angles_deg=np.asarray(al.angles_deg[0]), h_live=np.asarray(hm.height)[k],
-                      align_ms_per_scene=float(align_ms), looked_again=np.asarray(again)[k])
+
+    def cut(a):  # host copy of the K real scenes (drops the padding of a multi-device layout)
+        return np.asarray(a)[:K]
+
+    return LiveResult(poses=cut(poses), refused=cut(refused), success=cut(ok & ~refused), pos_err_mm=cut(pos),
+                      yaw_err_deg=cut(yaw), align_pos_err_mm=cut(a_pos), align_yaw_err_deg=cut(a_yaw),
+                      frames_used=cut(used), v_live=cut(v_live), confidence=cut(al.confidence),
+                      score=cut(al.score), dyaw_deg=cut(al.dyaw_deg), T=cut(al.T), scores=cut(al.scores),
+                      angles_deg=np.asarray(al.angles_deg[0]), h_live=cut(hm.height),
+                      align_ms_per_scene=float(align_ms), looked_again=cut(again))
