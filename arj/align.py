@@ -48,7 +48,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from arj.geometry import DEFAULT_OBJECT_THRESHOLD, HeightmapSpec, planar_pose
+from arj.geometry import DEFAULT_OBJECT_THRESHOLD, HeightmapSpec, matmul, planar_pose
 
 __all__ = [
     "YawEstimate", "Alignment", "DemoBank", "AlignBank",
@@ -296,7 +296,7 @@ def _blur(img, sigma):
     if sigma <= 0:
         return img
     G = jnp.asarray(_gauss_matrix(img.shape[-1], sigma))
-    return G @ img @ G.T
+    return matmul(matmul(G, img), G.T)
 
 
 def _grad(img):
@@ -574,8 +574,8 @@ def _gauss_newton_level(T, J, I, theta, tx, ty, iters):
         scale = 1.5 * jnp.sum(a) / (jnp.sum(a > 0) + 1.0) + 1e-6
         w = jnp.where(a <= scale, 1.0, scale / (a + _EPS))
         Jw = Jt * w[None]
-        Hm = Jw @ J
-        g = Jw @ r
+        Hm = matmul(Jw, J)
+        g = matmul(Jw, r)
         Hm = Hm + (1e-6 * jnp.trace(Hm) + _EPS) * jnp.eye(3, dtype=Hm.dtype)
         d = jnp.linalg.solve(Hm, g)
         theta_new = theta - d[0]

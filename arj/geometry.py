@@ -25,6 +25,23 @@ __all__ = [
     "DEFAULT_OBJECT_THRESHOLD", "DEFAULT_MAX_DEPTH",
 ]
 
+# Geometry runs its small matrix products at full float32 precision. On GPUs (A100, H100) XLA's default
+# lets float32 dots use TF32 (a 10-bit mantissa): a point 0.5 m from the camera then moves by ~0.3 mm and
+# depth misses MuJoCo's by > 1e-4 m on a third of the pixels (measured on an H100). The neural layers keep
+# the default precision; only poses, points and rays pass through these two.
+HIGHEST = jax.lax.Precision.HIGHEST
+
+
+def matmul(a, b):
+    """``a @ b`` (jnp broadcasting rules) at full float32 precision on every backend (no TF32 on GPUs)."""
+    return jnp.matmul(a, b, precision=HIGHEST)
+
+
+def einsum(subscripts: str, *operands):
+    """``jnp.einsum`` at full float32 precision on every backend (no TF32 on GPUs)."""
+    return jnp.einsum(subscripts, *operands, precision=HIGHEST)
+
+
 DEFAULT_MAX_DEPTH = 10.0  # m, RealSense D435 ideal range upper end; beyond it a reading is "no reading"
 DEFAULT_OBJECT_THRESHOLD = 0.005  # m above the table that counts as object in V(h)
 
@@ -132,7 +149,7 @@ def pose_from_xyzrpy(x, y, z, roll, pitch, yaw):
     """4x4 pose from a position (m) and roll/pitch/yaw (rad): ``R = Rz(yaw) @ Ry(pitch) @ Rx(roll)``.
     Scalars or equally shaped arrays; returns float[..., 4, 4]."""
     x, y, z, roll, pitch, yaw = jnp.broadcast_arrays(*(jnp.asarray(v, jnp.float32) for v in (x, y, z, roll, pitch, yaw)))
-    R = rot_z(yaw) @ rot_y(pitch) @ rot_x(roll)
+    R = matmul(matmul(rot_z(yaw), rot_y(pitch)), rot_x(roll))
     return _homogeneous(R, jnp.stack([x, y, z], -1))
 
 
@@ -152,7 +169,7 @@ def compose(*poses):
         raise ValueError("compose() needs at least one pose")
     out = jnp.asarray(poses[0])
     for p in poses[1:]:
-        out = out @ jnp.asarray(p)
+        out = matmul(out, jnp.asarray(p))
     return out
 
 
@@ -160,7 +177,7 @@ def invert(T):
     """Inverse of a rigid 4x4 pose (R^T, -R^T t), exact for orthonormal R. float[..., 4, 4]."""
     T = jnp.asarray(T)
     Rt = jnp.swapaxes(T[..., :3, :3], -1, -2)
-    t = -(Rt @ T[..., :3, 3:4])[..., 0]
+    t = -matmul(Rt, T[..., :3, 3:4])[..., 0]
     return _homogeneous(Rt, t)
 
 
@@ -168,7 +185,7 @@ def transform_points(T, points):
     """Apply 4x4 pose(s) ``T`` [..., 4, 4] to points [..., 3] (broadcasting over leading axes)."""
     T = jnp.asarray(T)
     points = jnp.asarray(points)
-    return jnp.einsum("...ij,...j->...i", T[..., :3, :3], points) + T[..., :3, 3]
+    return einsum("...ij,...j->...i", T[..., :3, :3], points) + T[..., :3, 3]
 
 
 def planar_pose(x, y, yaw, z=0.0):
@@ -212,11 +229,11 @@ def se3_exp(twist):
     B = jnp.where(small, 0.5 - th2 / 24.0 + t4 / 720.0, (1.0 - jnp.cos(th)) / jnp.maximum(th2, 1e-24))
     C = jnp.where(small, 1.0 / 6.0 - th2 / 120.0 + t4 / 5040.0, (th - jnp.sin(th)) / (th * jnp.maximum(th2, 1e-24)))
     K = skew(w)
-    K2 = K @ K
+    K2 = matmul(K, K)
     eye = jnp.eye(3, dtype=jnp.float32)
     R = eye + A * K + B * K2
     V = eye + B * K + C * K2
-    return _homogeneous(R, (V @ v[..., None])[..., 0])
+    return _homogeneous(R, matmul(V, v[..., None])[..., 0])
 
 
 def se3_log(T):
@@ -236,8 +253,8 @@ def se3_log(T):
     # V^-1 = I - K/2 + (1/th^2) (1 - (th sin th) / (2 (1 - cos th))) K^2
     coef = jnp.where(th2 < 1e-2, 1.0 / 12.0 + th2 / 720.0 + th2 * th2 / 30240.0,
                      (1.0 - thv * jnp.sin(thv) / jnp.maximum(2.0 * (1.0 - jnp.cos(thv)), 1e-24)) / jnp.maximum(th2, 1e-24))
-    Vinv = jnp.eye(3, dtype=jnp.float32) - 0.5 * K + coef * (K @ K)
-    return jnp.concatenate([(Vinv @ t[..., None])[..., 0], w], -1)
+    Vinv = jnp.eye(3, dtype=jnp.float32) - 0.5 * K + coef * matmul(K, K)
+    return jnp.concatenate([matmul(Vinv, t[..., None])[..., 0], w], -1)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -332,7 +349,7 @@ def _fuse(depths, T_world_cam, gripper_box, prior_height, prior_seen, *, intrins
     pts, valid = jax.vmap(lambda d: depth_to_points(d, intrinsics, max_depth))(depths)  # [N,H,W,3]
     lo, hi = gripper_box[0], gripper_box[1]
     in_gripper = jnp.all((pts >= lo) & (pts <= hi), axis=-1)
-    world = jnp.einsum("nij,nhwj->nhwi", T_world_cam[:, :3, :3], pts) + T_world_cam[:, None, None, :3, 3]
+    world = einsum("nij,nhwj->nhwi", T_world_cam[:, :3, :3], pts) + T_world_cam[:, None, None, :3, 3]
     x, y, z = world[..., 0], world[..., 1], world[..., 2]
     col = jnp.floor((x - spec.x_min) / spec.pixel_size).astype(jnp.int32)
     row = jnp.floor((y - spec.y_min) / spec.pixel_size).astype(jnp.int32)

@@ -4,7 +4,7 @@ Collects the C2F data set of one object (default the mug reach bottleneck, 320 x
 64 x 64, randomised lighting) once, then trains the two networks
 
 * as two members of one ``lax.scan`` program, vmapped (``members="vmap"``) and mapped one after the other
-  inside the program (``members="map"``; what ``"auto"`` picks on CPU), and
+  inside the program (``members="map"``; what ``"auto"`` picks on every backend), and
 * the baseline in the same run: the same two networks trained in two separate single-network runs,
 
 ``--repeats`` times each; medians after ahead-of-time compilation (``compile_s`` reported separately).
@@ -85,16 +85,15 @@ def main(argv=None) -> dict:
         "batch_size": a.batch_size, "steps": steps, "net": {"channels": list(cfg.net.channels),
                                                             "fc": list(cfg.net.fc)},
         "camera": [a.width, a.height], "object": a.object, "repeats": a.repeats,
-        "auto_mode": "map" if jax.default_backend() == "cpu" else "vmap",
-        "train_s": statistics.median(vm if jax.default_backend() != "cpu" else mp),
-        "compile_s": statistics.median(comp if jax.default_backend() != "cpu" else mp_comp),
+        "auto_mode": "map",
+        "train_s": statistics.median(mp),
+        "compile_s": statistics.median(mp_comp),
         "vmap_train_s": statistics.median(vm), "vmap_compile_s": statistics.median(comp),
         "map_train_s": statistics.median(mp), "map_compile_s": statistics.median(mp_comp),
         "separate_train_s": statistics.median(seq), "separate_compile_s": statistics.median(seq_comp),
         "speedup_vmap_vs_separate": statistics.median(seq) / statistics.median(vm),
         "speedup_map_vs_separate": statistics.median(seq) / statistics.median(mp),
-        "samples_per_s_auto": float(sum(steps) * a.batch_size / statistics.median(
-            vm if jax.default_backend() != "cpu" else mp)),
+        "samples_per_s_auto": float(sum(steps) * a.batch_size / statistics.median(mp)),
         "collect_s": collect_s, "collect_images_per_s": a.samples / collect_s,
         "loss_first": losses[0], "loss_last": losses[1],
         "loadavg_before": [round(v, 2) for v in load0], "loadavg_after": [round(v, 2) for v in os.getloadavg()],

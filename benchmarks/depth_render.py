@@ -174,7 +174,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--gpu", action="store_true", help="GPU throughput mode (batch 1024 @ 320x180, 4096 @ 64x64)")
     ap.add_argument("--batch", type=int, default=16)
-    ap.add_argument("--chunk", type=int, default=None, help="rays per tile (default: camera default on CPU, 2**24 on GPU)")
+    ap.add_argument("--chunk", type=int, default=None, help="rays per tile (default: camera.default_chunk(): 8192 on CPU, 2**22 on GPU)")
     ap.add_argument("--reps", type=int, default=7)
     ap.add_argument("--check", type=int, default=16, help="images per case compared with C")
     args = ap.parse_args(argv)
@@ -190,7 +190,7 @@ def main(argv=None):
     mug = build_scene("mug")
     full, small = d435(320, 180), d435(64, 64)
     if args.gpu:
-        chunk = args.chunk or (1 << 24)
+        chunk = args.chunk or camera.GPU_CHUNK
         top = run_case("cluttered", *clutter, full, 1024, chunk, args.reps, args.check)
         cases = [run_case("mug", *mug, full, 1024, chunk, args.reps, args.check),
                  run_case("cluttered_64x64", *clutter, small, 4096, chunk, args.reps, args.check),

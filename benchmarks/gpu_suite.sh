@@ -6,6 +6,8 @@
 #   bash benchmarks/gpu_suite.sh A      # depth render, renderer training, pipeline row, ring-on-peg ensemble, C2F
 #   bash benchmarks/gpu_suite.sh C      # the same five, shorter (a lease of ~8 minutes)
 #   bash benchmarks/gpu_suite.sh Q      # depth render and renderer training only (a short lease)
+#   bash benchmarks/gpu_suite.sh R      # depth agreement and tile sizes, ring-on-peg ensemble, pipeline row
+#   bash benchmarks/gpu_suite.sh F      # the four issue numbers once more, pipeline last with the most time
 #   bash benchmarks/gpu_suite.sh B      # C2F training, physics steps, uq_train
 #
 # MuJoCo wheels may be carried in .whl/ (see README, "GPU benchmarks"); they are installed into /tmp/site.
@@ -72,6 +74,19 @@ case "${1:-A}" in
   Q)  # the two shortest issue targets, for a short lease
     bench depth_render 90 benchmarks/depth_render.py --gpu --reps 3 --check 4
     bench renderer_train 110 benchmarks/renderer_train.py
+    ;;
+  R)  # after the float32-precision fix: depth agreement, two other tile sizes, ring-on-peg, the pipeline row
+    bench depth_render 80 benchmarks/depth_render.py --gpu --reps 5 --check 8
+    bench depth_render_chunk26 70 benchmarks/depth_render.py --gpu --reps 3 --check 4 --chunk 67108864
+    bench depth_render_chunk22 70 benchmarks/depth_render.py --gpu --reps 3 --check 4 --chunk 4194304
+    bench ringpeg_train 240 benchmarks/ringpeg_train.py --thesis-size --repeats 1 --baseline-members 2
+    bench pipeline 150 benchmarks/pipeline.py --scenes 25 --repeats 2 --no-loop-baseline
+    ;;
+  F)  # the final code once: depth (2**22 tiles), C2F (members mapped), ring-on-peg (members mapped), pipeline row
+    bench depth_render 80 benchmarks/depth_render.py --gpu --reps 5 --check 8
+    bench c2f_train 110 benchmarks/c2f_train.py --repeats 1
+    bench ringpeg_train 150 benchmarks/ringpeg_train.py --thesis-size --repeats 2 --baseline-members 2
+    bench pipeline 330 benchmarks/pipeline.py --scenes 25 --repeats 2 --no-loop-baseline
     ;;
   B)
     bench c2f_train 220 benchmarks/c2f_train.py --repeats 2

@@ -246,6 +246,18 @@ def test_tiling_does_not_change_the_result():
         assert np.mean(np.asarray(o.geom_id) == np.asarray(outs[0].geom_id)) >= 0.999
 
 
+def test_default_chunk_follows_the_backend():
+    """chunk=None is the backend's tile size (8192 rays on CPU, 2**22 on GPU); an explicit chunk is kept."""
+    import jax
+    want = camera.DEFAULT_CHUNK if jax.default_backend() == "cpu" else camera.GPU_CHUNK
+    assert camera.default_chunk() == want and camera.default_chunk(123) == 123
+    rng = np.random.default_rng(3)
+    m, d, mm, dd = build(random_scene_xml(rng, n=4))
+    T = random_cameras(rng, 2)
+    a, b = render_depth(mm, dd, T, d435(32, 20)), render_depth(mm, dd, T, d435(32, 20), chunk=want)
+    np.testing.assert_array_equal(np.asarray(a.depth), np.asarray(b.depth))
+
+
 def test_depth_back_projects_onto_the_table():
     """z-depth convention: arj.geometry.depth_to_points of table pixels lands on z = 0 in the world."""
     xml = '<mujoco><asset><material name="mat"/></asset><worldbody><geom type="plane" size="0 0 1" material="mat"/></worldbody></mujoco>'

@@ -62,6 +62,24 @@ def _cubic(n, seed):
 
 
 GRID = jnp.linspace(-7, 7, 57)[:, None]
+
+
+def test_deep_ensemble_members_mapped_equal_vmapped():
+    """TrainSettings(members="map") trains the same members as "vmap", one after the other."""
+    m = uq.deep_ensemble(3)
+    net = nn.mlp(m.net_outputs(1), (16,))
+    out = {}
+    for mode in ("vmap", "map"):
+        train = jax.jit(m.make_train(net, uq.TrainSettings(epochs=5, batch_size=10, members=mode)))
+        out[mode] = train(hashrng.key(1), _cubic(60, 1), uq.make_hyper(lr=1e-2))
+    pv, pm = out["vmap"][0], out["map"][0]
+    assert jax.tree.structure(pv) == jax.tree.structure(pm)
+    for a, b in zip(jax.tree.leaves(pv), jax.tree.leaves(pm)):
+        assert a.shape == b.shape and a.shape[0] == 3
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(out["vmap"][1]["loss"]), np.asarray(out["map"][1]["loss"]), rtol=1e-4)
+    with pytest.raises(ValueError, match="members"):
+        uq.TrainSettings(members="pmap")
 OOD = np.abs(np.asarray(GRID[:, 0])) > 4
 
 

@@ -34,6 +34,7 @@ from jax import lax
 from arj import sim
 from arj.baselines import common as C
 from arj.config import field
+from arj.geometry import matmul
 
 __all__ = ["BCSettings", "BCData", "expert_velocity", "collect", "train", "rollout", "ROWS"]
 
@@ -84,7 +85,7 @@ def _kin_step(T, vel, dt):
     """Kinematic planar step: ``T @ expm(dt * [vx, vy, 0, 0, 0, w_yaw])``."""
     z = jnp.zeros_like(vel[..., 0])
     xi = jnp.stack([vel[..., 0], vel[..., 1], z, z, z, vel[..., 2]], -1)
-    return T @ sim.se3_exp(xi * dt)
+    return matmul(T, sim.se3_exp(xi * dt))
 
 
 @partial(jax.jit, static_argnums=(3, 4, 5, 6, 7))

@@ -33,7 +33,7 @@ from jax import lax
 
 from arj import optim, sim
 from arj.config import field
-from arj.geometry import pose_from_xyzrpy
+from arj.geometry import einsum, matmul, pose_from_xyzrpy
 from arj.imitation.live import LiveConfig, replay
 from arj.io import load_pytree, save_pytree
 from arj.nn import cnn_regressor, hashrng
@@ -72,7 +72,7 @@ def planar_offset(T_cur, T_goal):
     T_goal = jnp.asarray(T_goal, jnp.float32)
     d = T_goal[..., :3, 3] - T_cur[..., :3, 3]
     R = T_cur[..., :3, :3]
-    local = jnp.einsum("...ji,...j->...i", R, d)
+    local = einsum("...ji,...j->...i", R, d)
     return jnp.stack([local[..., 0], local[..., 1], _wrap(_yaw(T_goal) - _yaw(T_cur))], -1)
 
 
@@ -99,8 +99,8 @@ def bottleneck_poses(scene, poses, X_demo_start):
     object's planar motion from the demo pose to ``poses`` float[K, 3]) -- the TRUE target of the viewpoint
     alignment, used for labels and scoring only."""
     demo = planar_T(jnp.asarray(scene.info.demo_pose, jnp.float32))
-    motion = planar_T(poses) @ jnp.linalg.inv(demo)
-    return motion @ jnp.asarray(X_demo_start, jnp.float32)
+    motion = matmul(planar_T(poses), jnp.linalg.inv(demo))
+    return matmul(motion, jnp.asarray(X_demo_start, jnp.float32))
 
 
 def random_start_poses(key, n: int, workspace: float, height: float, xy_frac: float, yaw_deg: float):
@@ -146,8 +146,10 @@ def _observe(scene, obj_poses, T_world_ee, light, gain, size):
         d = sim.set_gripper_pose(scene, d, T)
         T_cam = sim.camera_pose(scene, d)
         d1 = jax.tree_util.tree_map(lambda x: x[None], d)
+        # one image per vmapped call: keep the CPU tile (8192 rays) on every backend -- on one H100 the
+        # C2F benchmark (2,500 images) ran 85 s with it and past 110 s with the GPU default (2**22)
         r = _cam.render_depth_scenes(scene.mjx_model, d1, T_cam[None], intr, max_depth=SCAN_MAX_DEPTH,
-                                     geom_mask=mask, light=L)
+                                     geom_mask=mask, light=L, chunk=_cam.DEFAULT_CHUNK)
         gray = jnp.clip(r.gray[0] * g, 0.0, 1.0)
         depth = r.depth[0]
         depth = jnp.where(jnp.isfinite(depth), depth, 0.0)
@@ -204,9 +206,9 @@ class TrainConfig:
     ``batch_size``, learning rate ``lr`` with cosine decay to ``lr * 0.05``; ``chunks``: the scan is split into
     that many jitted calls for the progress bar (GPU). ``members``: how members of one group run: "vmap" (one
     batched program) or "map" (one member after the other, the same compiled single-member program) or
-    "auto" (vmap, except on CPU where XLA lowers a vmapped convolution to a grouped convolution that was
-    measured ~2.2x slower than running the members one after the other: 0.90 s vs 2 x 0.21 s per step of
-    batch 64, 2-core CPU). ``cpu_unroll``: on CPU each call runs that many FULLY UNROLLED steps -- XLA:CPU
+    "auto" (map on every backend: XLA lowers a vmapped convolution to a grouped convolution, measured slower
+    than running the members one after the other on the 2-core CPU, 0.90 s vs 2 x 0.21 s per step of batch
+    64, and on one H100, 1.10 s vs 0.40 s for the four C2F networks on 2,500 samples). ``cpu_unroll``: on CPU each call runs that many FULLY UNROLLED steps -- XLA:CPU
     runs convolutions inside a while loop (``lax.scan``) ~20x slower than outside one (measured 1.37 s vs
     0.04-0.07 s per step), so CPU training is a Python loop over short unrolled blocks."""
 
@@ -334,7 +336,7 @@ def _train_group(keys, x, y, counts, offsets, total, cfg: TrainConfig, net: NetS
     """Members with the same step count ``total``. Returns (Regressor [G], losses [G, total], compile_s,
     train_s)."""
     cpu = jax.default_backend() == "cpu"
-    mode = cfg.members if cfg.members != "auto" else ("map" if cpu else "vmap")
+    mode = "map" if cfg.members == "auto" else cfg.members
     if mode == "map" and len(counts) > 1:
         parts = [_train_group(keys[i:i + 1], x, y, counts[i:i + 1], offsets[i:i + 1], total, cfg, net, bar)
                  for i in range(len(counts))]

@@ -156,7 +156,7 @@ def _render(scene, T_world_ee, distractor_poses, *, supersample, chunk, batch):
 
 
 def render_images(scene: sim.Scene, T_world_ee, distractor_poses=None, *, supersample: int = 1,
-                  chunk: int = _cam.DEFAULT_CHUNK, batch: int = 256):
+                  chunk: int | None = None, batch: int = 256):
     """Wrist-camera colour images float32[N, H, W, 3] in [0, 1] (H = W = camera size / ``supersample``) of
     ``scene`` with the gripper at ``T_world_ee`` float[N, 4, 4] and, for a scene with distractors, the
     distractors at ``distractor_poses`` float[N, n_distractors, 3] (x, y, yaw; m, m, rad; ``None`` = all
@@ -179,7 +179,8 @@ def render_images(scene: sim.Scene, T_world_ee, distractor_poses=None, *, supers
     if not isinstance(batch, (int, np.integer)) or batch < 1:
         raise ValueError(f"batch={batch!r}: expected a positive integer")
     batch = int(min(batch, T.shape[0]))
-    return _render(scene, T, distractor_poses, supersample=int(supersample), chunk=int(chunk), batch=batch)
+    return _render(scene, T, distractor_poses, supersample=int(supersample), chunk=int(_cam.default_chunk(chunk)),
+                   batch=batch)
 
 
 # ----------------------------------------------------------------------------------------------- OOD sets

@@ -106,6 +106,8 @@ class TrainConfig:
     clip_norm: float = field(0.0, ge=0.0)
     schedule: str = field("cosine", choices=("constant", "cosine", "warmup", "warmup_cosine"))
     warmup_steps: int = field(0, ge=0)
+    members: str = field("map", choices=("map", "vmap"),
+                         help="deep-ensemble members one after the other (map) or batched (vmap); see uq.TrainSettings")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -260,7 +262,7 @@ def net_for(config: RingpegConfig, name: str) -> nn.Layer:
 def settings_for(config: RingpegConfig) -> uq.TrainSettings:
     t = config.train
     return uq.TrainSettings(epochs=t.epochs, batch_size=t.batch_size, optimizer=t.optimizer, schedule=t.schedule,
-                            warmup_steps=t.warmup_steps)
+                            warmup_steps=t.warmup_steps, members=t.members)
 
 
 def hyper_for(config: RingpegConfig, name: str) -> uq.Hyper:

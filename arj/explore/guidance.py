@@ -40,7 +40,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from arj.geometry import Heightmap, HeightmapSpec, cell_centers, empty_heightmap, fuse_heightmap, object_area
+from arj.geometry import (Heightmap, HeightmapSpec, cell_centers, empty_heightmap, fuse_heightmap, matmul,
+                          object_area)
 from arj.sim import gripper as _gr
 from arj.sim.scan import SCAN_MAX_DEPTH, default_scan_height, render_views
 from arj.explore.renderer import Renderer, _apply, coarse_spec, coarsen
@@ -267,7 +268,7 @@ def in_view(fp: ViewFootprint, cspec: HeightmapSpec, z, cam_xy):
     """bool[R, C]: the cells of ``cspec`` (heights ``z`` float[R, C], m) inside the view of the camera above
     ground point ``cam_xy`` float[2] (m); occlusion is ignored."""
     a1, a2, depth = _view_axes(fp, cspec, z)
-    q = jnp.asarray(fp.A) @ cam_xy
+    q = matmul(jnp.asarray(fp.A), cam_xy)
     u, v = (a1 - q[0]) / depth, (a2 - q[1]) / depth
     return (u >= fp.lo[0]) & (u <= fp.hi[0]) & (v >= fp.lo[1]) & (v <= fp.hi[1])
 
@@ -306,7 +307,7 @@ def coverage_direction(pred, seen, cam_xy, cspec: HeightmapSpec, inside, fp: Vie
     cov = coverage_map(w, z, fp, cspec)
     q1, q2 = jnp.asarray(fp.q1), jnp.asarray(fp.q2)
     Q = jnp.stack(jnp.meshgrid(q1, q2, indexing="ij"), -1)            # [Q1, Q2, 2] camera-aligned
-    P = Q @ jnp.asarray(fp.A)                                          # world: p = A^T q (rows)
+    P = matmul(Q, jnp.asarray(fp.A))                                        # world: p = A^T q (rows)
     ok = jnp.all((P >= fp.reach_lo - 1e-6) & (P <= fp.reach_hi + 1e-6), -1)
     cov = jnp.where(ok, cov, -1.0)
     best = cov.max()

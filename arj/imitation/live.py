@@ -34,8 +34,8 @@ import numpy as np
 
 from arj import parallel
 from arj.align import AlignBank, align_batch, make_align_bank
-from arj.geometry import (HeightmapSpec, empty_heightmap, fuse_heightmap, invert, merge_heightmaps, object_area,
-                          object_mask, se3_log)
+from arj.geometry import (HeightmapSpec, empty_heightmap, fuse_heightmap, invert, matmul, merge_heightmaps,
+                          object_area, object_mask, se3_log)
 from arj.imitation.demo import Demo, make_demo
 from arj.imitation.experts import ExpertConfig, expert_actions
 from arj import sim
@@ -140,7 +140,7 @@ def _pose_error(T, T_ref):
 def _servo_action(scene, d, T_target, g, v_max, w_max):
     dt = scene.info.gripper.config.control_dt
     Tc = sim.fk(d.ctrl[np.asarray(scene.info.ids.arm_act)])
-    xi = se3_log(invert(Tc) @ T_target) / dt
+    xi = se3_log(matmul(invert(Tc), T_target)) / dt
     v, w = xi[:3], xi[3:]
     v = v * jnp.minimum(1.0, v_max / jnp.maximum(jnp.linalg.norm(v), 1e-12))
     w = w * jnp.minimum(1.0, w_max / jnp.maximum(jnp.linalg.norm(w), 1e-12))
@@ -341,11 +341,11 @@ def align_and_repeat(scene, demo: Demo, poses, task: str, cfg: LiveConfig = Live
     refused = (~al.valid) | (al.confidence < cfg.min_confidence) | _touches_border(hm.height, demo.object_threshold,
                                                                                   cfg.border_cells)
     X = jnp.asarray(demo.X_demo_start, jnp.float32)
-    T_start = al.T @ X
+    T_start = matmul(al.T, X)
     # true target of the alignment: the true object motion applied to the demo start pose
     T_obj_demo = np.asarray(sim.object_T(scene, scene.data0))  # host copy: data may span devices
-    T_true = jax.vmap(lambda d: sim.object_T(scene, d))(data) @ invert(T_obj_demo)
-    a_pos, a_yaw = _pose_error(T_start, T_true @ X)
+    T_true = matmul(jax.vmap(lambda d: sim.object_T(scene, d))(data), invert(T_obj_demo))
+    a_pos, a_yaw = _pose_error(T_start, matmul(T_true, X))
     # refused scenes do not act: they get their own start pose as target and the outcome is masked
     T_start = jnp.where(refused[:, None, None], jax.vmap(lambda d: sim.ee_pose(scene, d))(data), T_start)
     ok, pos, yaw = _check_outcome(scene, task, data, T_start, demo.actions, cfg)

@@ -47,10 +47,10 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from arj.geometry import DEFAULT_MAX_DEPTH, Intrinsics
+from arj.geometry import DEFAULT_MAX_DEPTH, Intrinsics, einsum
 
 __all__ = ["DepthRender", "GeomTable", "geom_table", "render_depth", "render_depth_scenes",
-           "render_geoms", "PLANE", "SPHERE", "CAPSULE", "ELLIPSOID", "BOX", "SUPPORTED_TYPES"]
+           "render_geoms", "default_chunk", "DEFAULT_CHUNK", "GPU_CHUNK", "PLANE", "SPHERE", "CAPSULE", "ELLIPSOID", "BOX", "SUPPORTED_TYPES"]
 
 # mjtGeom values
 PLANE, HFIELD, SPHERE, CAPSULE, ELLIPSOID, CYLINDER, BOX, MESH, SDF = 0, 1, 2, 3, 4, 5, 6, 7, 8
@@ -60,6 +60,18 @@ _TYPE_NAMES = {0: "plane", 1: "hfield", 2: "sphere", 3: "capsule", 4: "ellipsoid
 _DEFAULT_GEOM_RGBA = (0.5, 0.5, 0.5, 1.0)
 _MISS = np.int32(np.iinfo(np.int32).max)
 DEFAULT_CHUNK = 8192  # rays per tile on CPU (a few rows of a 320 x 180 image)
+# rays per tile on GPUs: on one H100 at batch 1024 x 320 x 180, 2**22 gave 117,600 mug images/s against
+# 92,200 at 2**24 and 78,000 at 2**26 (cluttered scene: 88,500 / 68,900 / 58,800), with 5-7 bytes of XLA
+# temporaries per ray against 39-70; 8192 would run the tile loop ~7,000 times.
+GPU_CHUNK = 1 << 22
+
+
+def default_chunk(chunk=None) -> int:
+    """Rays per tile: ``chunk`` itself, or (None) ``DEFAULT_CHUNK`` on the CPU backend and ``GPU_CHUNK``
+    on any other (GPU) backend."""
+    if chunk is None:
+        return DEFAULT_CHUNK if jax.default_backend() == "cpu" else GPU_CHUNK
+    return chunk
 DEFAULT_AMBIENT = 0.3
 GEOMS_PER_KERNEL = 16  # geoms fused into one kernel; the running packed minimum chains the kernels of a tile
 
@@ -192,8 +204,8 @@ def _params(types, size, geom_xpos, geom_xmat, T_world_cam):
     R = T_world_cam[:, :3, :3]
     o = T_world_cam[:, :3, 3]
     Gm = geom_xmat  # [B, G, 3, 3], local -> world
-    p = jnp.einsum("bgji,bgj->bgi", Gm, o[:, None, :] - geom_xpos)
-    M = jnp.einsum("bgji,bjk->bgik", Gm, R)
+    p = einsum("bgji,bgj->bgi", Gm, o[:, None, :] - geom_xpos)  # full float32: TF32 moves depth by ~0.3 mm
+    M = einsum("bgji,bjk->bgik", Gm, R)
     tarr = np.asarray(types)
     s = size[None]
     # inside tests (C returns the exit point from inside a closed surface)
@@ -388,7 +400,7 @@ def _lambert(st: _Static, local, depth, x, y, p, M, size, light_cam):
     sz = size[bidx, local]
     r = jnp.stack(jnp.broadcast_arrays(x, y, jnp.ones_like(x)), -1)
     r = jnp.broadcast_to(r, pg.shape)
-    l = jnp.einsum("...ij,...j->...i", Mg, r)
+    l = einsum("...ij,...j->...i", Mg, r)
     hpt = pg + depth[..., None] * l  # local hit point
     safe = jnp.where(sz > 0, sz, 1.0)
     n_ell = hpt / (safe * safe)
@@ -399,7 +411,7 @@ def _lambert(st: _Static, local, depth, x, y, p, M, size, light_cam):
     n_plane = jnp.broadcast_to(jnp.asarray([0.0, 0.0, 1.0], hpt.dtype), hpt.shape)
     t = types[..., None]
     n = jnp.where(t == PLANE, n_plane, jnp.where(t == BOX, n_box, jnp.where(t == CAPSULE, n_caps, n_ell)))
-    n_cam = jnp.einsum("...ji,...j->...i", Mg, n)  # M^T n: local -> camera frame
+    n_cam = einsum("...ji,...j->...i", Mg, n)  # M^T n: local -> camera frame
     n_cam = n_cam / jnp.maximum(jnp.linalg.norm(n_cam, axis=-1, keepdims=True), 1e-12)
     lam = jnp.maximum(0.0, -jnp.sum(n_cam * light_cam[:, None, None, :], -1))
     return st.ambient + (1.0 - st.ambient) * lam
@@ -413,7 +425,7 @@ def _render(size, rgba, geom_xpos, geom_xmat, T_world_cam, light, st: _Static):
     n_rt = H // th
     T = T_world_cam.astype(jnp.float32)
     p, M, inside = _params(st.types, size, geom_xpos.astype(jnp.float32), geom_xmat.astype(jnp.float32), T)
-    light_cam = jnp.einsum("bji,j->bi", T[:, :3, :3], light)  # R^T L
+    light_cam = einsum("bji,j->bi", T[:, :3, :3], light)  # R^T L
     x = ((jnp.arange(W, dtype=jnp.float32) - st.cx) * (1.0 / st.fx))[None, None, :]
 
     # per-tile parameters as lax.map inputs (small: [n_it, ipt, G, ...]); tile i is rows v0.. of images b0..
@@ -482,7 +494,7 @@ def _check_intrinsics(intrinsics):
 
 
 def render_geoms(table: GeomTable, geom_xpos, geom_xmat, T_world_cam, intrinsics: Intrinsics, *,
-                 max_depth: float = DEFAULT_MAX_DEPTH, chunk: int = DEFAULT_CHUNK, with_rgb: bool = False,
+                 max_depth: float = DEFAULT_MAX_DEPTH, chunk: int | None = None, with_rgb: bool = False,
                  light=None, ambient: float = DEFAULT_AMBIENT) -> DepthRender:
     """Core caster: B images, image b seeing the geoms of ``table`` posed by ``geom_xpos[b]``/``geom_xmat[b]``.
 
@@ -495,7 +507,8 @@ def render_geoms(table: GeomTable, geom_xpos, geom_xmat, T_world_cam, intrinsics
         ``((u - cx) / fx, (v - cy) / fy, 1)`` in the camera frame.
       max_depth: hits farther than this z-depth (m) are "no hit".
       chunk: rays per tile of the ``lax.map`` loop (bounds XLA temporaries); a tile is a block of whole
-        rows of one image, or of whole images when ``chunk`` >= H * W.
+        rows of one image, or of whole images when ``chunk`` >= H * W. None: ``default_chunk()`` (8192 on
+        CPU, 2**22 on GPU).
       with_rgb: also return the colour image.
       light: None (flat shading) or float[3] world direction the light travels, e.g. (0, 0, -1).
       ambient: ambient fraction of the Lambert shading, in [0, 1].
@@ -516,6 +529,7 @@ def render_geoms(table: GeomTable, geom_xpos, geom_xmat, T_world_cam, intrinsics
         raise ValueError(f"geom_xmat.shape={tuple(jnp.asarray(geom_xmat).shape)}: expected (B={B}, {ngeom}, 3, 3)")
     if not (float(max_depth) > 0):
         raise ValueError(f"max_depth={max_depth!r}: expected a positive distance in meters")
+    chunk = default_chunk(chunk)
     if int(chunk) < 1:
         raise ValueError(f"chunk={chunk!r}: expected a positive number of rays per tile")
     if not (0.0 <= float(ambient) <= 1.0):
@@ -556,7 +570,7 @@ def render_geoms(table: GeomTable, geom_xpos, geom_xmat, T_world_cam, intrinsics
 
 
 def render_depth(model, data, T_world_cam, intrinsics: Intrinsics, *, max_depth: float = DEFAULT_MAX_DEPTH,
-                 geom_mask=None, geomgroup=None, chunk: int = DEFAULT_CHUNK, with_rgb: bool = False,
+                 geom_mask=None, geomgroup=None, chunk: int | None = None, with_rgb: bool = False,
                  light=None, ambient: float = DEFAULT_AMBIENT) -> DepthRender:
     """Render ONE scene (``data`` unbatched: ``geom_xpos[ngeom, 3]``, ``geom_xmat[ngeom, 3, 3]``) from B
     camera poses ``T_world_cam: float[B, 4, 4]`` (camera -> world, OpenCV camera frame).
@@ -585,7 +599,7 @@ def render_depth(model, data, T_world_cam, intrinsics: Intrinsics, *, max_depth:
 
 
 def render_depth_scenes(model, data, T_world_cam, intrinsics: Intrinsics, *, max_depth: float = DEFAULT_MAX_DEPTH,
-                        geom_mask=None, geomgroup=None, chunk: int = DEFAULT_CHUNK, with_rgb: bool = False,
+                        geom_mask=None, geomgroup=None, chunk: int | None = None, with_rgb: bool = False,
                         light=None, ambient: float = DEFAULT_AMBIENT) -> DepthRender:
     """Render B scenes, one camera each: ``data.geom_xpos: float[B, ngeom, 3]``, ``data.geom_xmat:
     float[B, ngeom, 3, 3]`` (a vmapped ``mjx.Data``), ``T_world_cam: float[B, 4, 4]``. The model (geom types,

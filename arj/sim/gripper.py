@@ -43,7 +43,7 @@ import numpy as np
 from jax import lax
 from mujoco import mjx
 
-from arj.geometry import Intrinsics, d435, pose_from_xyzrpy, se3_exp, xyzrpy_from_pose
+from arj.geometry import Intrinsics, d435, matmul, pose_from_xyzrpy, se3_exp, xyzrpy_from_pose
 from arj.sim.objects import (BIT_FINGER, BIT_GRASP, BIT_TABLE, GROUP_GRIPPER, GROUP_OBJECT, _BOX, _Builder,
                              add_material)
 
@@ -152,7 +152,7 @@ class GripperInfo:
 def facing_down(x, y, z, yaw=0.0):
     """float32[..., 4, 4] EE pose facing down with the TCP at (x, y, z) m and the finger-opening axis EE x at
     world yaw ``yaw`` (rad, CCW about +z): ``planar_pose(x, y, yaw, z) @ Rx(pi)``."""
-    return pose_from_xyzrpy(x, y, z, 0.0, 0.0, yaw) @ jnp.asarray(RX_PI, jnp.float32)
+    return matmul(pose_from_xyzrpy(x, y, z, 0.0, 0.0, yaw), jnp.asarray(RX_PI, jnp.float32))
 
 
 def add_gripper(spec: mujoco.MjSpec, config: GripperConfig = GripperConfig()) -> GripperInfo:
@@ -227,7 +227,7 @@ def fk(q):
     (m, rad)."""
     q = jnp.asarray(q, jnp.float32)
     T = pose_from_xyzrpy(q[..., 0], q[..., 1], q[..., 2], q[..., 5], q[..., 4], q[..., 3])
-    return T @ jnp.asarray(RX_PI, jnp.float32)
+    return matmul(T, jnp.asarray(RX_PI, jnp.float32))
 
 
 def _ix(t):
@@ -242,7 +242,7 @@ def ik(T_world_ee, q_ref=None):
     """Arm joint values float32[..., 6] = (x, y, z, yaw, pitch, roll) reaching ``T_world_ee`` [..., 4, 4].
     Yaw and roll are unwrapped to lie within pi of ``q_ref`` [..., 6] (default 0), so targets turn the
     short way and the yaw joint may exceed pi. Exact away from pitch = +-90 deg (gimbal lock)."""
-    T = jnp.asarray(T_world_ee, jnp.float32) @ jnp.asarray(RX_PI, jnp.float32)
+    T = matmul(jnp.asarray(T_world_ee, jnp.float32), jnp.asarray(RX_PI, jnp.float32))
     x, y, z, roll, pitch, yaw = jnp.moveaxis(xyzrpy_from_pose(T), -1, 0)
     if q_ref is not None:
         q_ref = jnp.asarray(q_ref, jnp.float32)
@@ -260,7 +260,7 @@ def integrate_twists(T_world_ee, actions, control_dt: float = 0.05):
         raise ValueError(f"actions.shape={tuple(a.shape)}: expected (T, 7)")
 
     def body(T, act):
-        T = T @ se3_exp(act[:6] * control_dt)
+        T = matmul(T, se3_exp(act[:6] * control_dt))
         return T, T
 
     _, traj = lax.scan(body, jnp.asarray(T_world_ee, jnp.float32), a)
@@ -277,7 +277,7 @@ def ee_pose(scene, data):
 
 def camera_pose(scene, data):
     """float32[4, 4] ``T_world_cam`` (OpenCV camera frame) of the wrist camera in ``data``."""
-    return ee_pose(scene, data) @ jnp.asarray(scene.info.gripper.T_ee_cam, jnp.float32)
+    return matmul(ee_pose(scene, data), jnp.asarray(scene.info.gripper.T_ee_cam, jnp.float32))
 
 
 def finger_target(g, info: GripperInfo):
@@ -365,7 +365,7 @@ def step(scene, data, action):
     if a.shape != (7,):
         raise ValueError(f"action.shape={tuple(a.shape)}: expected (7,) per scene (vmap for batches)")
     q0 = data.ctrl[_ix(scene.info.ids.arm_act)]
-    T1 = fk(q0) @ se3_exp(a[:6] * scene.info.gripper.config.control_dt)
+    T1 = matmul(fk(q0), se3_exp(a[:6] * scene.info.gripper.config.control_dt))
     q1 = ik(T1, q0)
     return _advance(scene, data, q0, q1, a[6])
 

@@ -86,7 +86,7 @@ def _render(scene, data, T_world_ee, *, max_depth, chunk, with_gripper):
     return r.depth, r.gray, T_cam
 
 
-def render_views(scene, data, T_world_ee, *, max_depth: float = SCAN_MAX_DEPTH, chunk: int = _cam.DEFAULT_CHUNK,
+def render_views(scene, data, T_world_ee, *, max_depth: float = SCAN_MAX_DEPTH, chunk: int | None = None,
                  with_gripper: bool = False) -> Scan:
     """Wrist-camera frames with the gripper put (kinematically) at each pose ``T_world_ee`` float[N, 4, 4] in
     the scene state ``data`` (one scene). The gripper's own geoms are not rendered unless ``with_gripper``
@@ -94,7 +94,7 @@ def render_views(scene, data, T_world_ee, *, max_depth: float = SCAN_MAX_DEPTH, 
     T = jnp.asarray(T_world_ee, jnp.float32)
     if T.ndim != 3 or T.shape[1:] != (4, 4):
         raise ValueError(f"T_world_ee.shape={tuple(T.shape)}: expected (N, 4, 4)")
-    depth, gray, T_cam = _render(scene, data, T, max_depth=float(max_depth), chunk=int(chunk),
+    depth, gray, T_cam = _render(scene, data, T, max_depth=float(max_depth), chunk=int(_cam.default_chunk(chunk)),
                                  with_gripper=bool(with_gripper))
     return Scan(depth, gray, T_cam, T)
 
@@ -115,7 +115,7 @@ def default_scan_poses(scene):
 
 
 def scan(scene, data=None, *, T_world_ee=None, max_depth: float = SCAN_MAX_DEPTH,
-         chunk: int = _cam.DEFAULT_CHUNK) -> Scan:
+         chunk: int | None = None) -> Scan:
     """The scripted planar scan of ``scene`` in state ``data`` (default ``scene.data0``, the demo scene):
     ``default_scan_poses(scene)`` unless explicit TCP poses ``T_world_ee`` [N, 4, 4] (e.g. ``scan_poses``)
     are given. Returns a ``Scan`` with N frames of the scene's wrist camera (``scene.info.intrinsics``)."""

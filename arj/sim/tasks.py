@@ -18,6 +18,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
+from arj.geometry import matmul
 from arj.sim import gripper as _gr
 from arj.sim import scene as _sc
 
@@ -37,7 +38,7 @@ class ReachError(NamedTuple):
 
 def reach_reference(scene, data, frame: str = "reach"):
     """float32[4, 4] reference ``T_world_ee`` of interaction ``frame`` for the object as posed in ``data``."""
-    return _sc.object_T(scene, data) @ jnp.asarray(scene.info.object.ee_pose(frame), jnp.float32)
+    return matmul(_sc.object_T(scene, data), jnp.asarray(scene.info.object.ee_pose(frame), jnp.float32))
 
 
 def reach_error(scene, data, T_world_ee=None, frame: str = "reach") -> ReachError:

@@ -135,7 +135,11 @@ def mimo(heads: int = 5, head: str = "none", loss: str = "mse", var_floor: float
 @dataclasses.dataclass(frozen=True)
 class TrainSettings:
     """Static training settings. optimizer: "adam" | "adamw" | "sgd"; schedule: "constant" | "cosine" |
-    "warmup" | "warmup_cosine" (over the total number of steps); unroll: ``lax.scan`` unroll factor."""
+    "warmup" | "warmup_cosine" (over the total number of steps); unroll: ``lax.scan`` unroll factor;
+    members: how a deep ensemble's members train inside the one program -- "vmap" (batched: best for the
+    small MLPs of the 1D study) or "map" (``lax.map``, one member after the other: best for CNNs, whose
+    vmapped convolutions XLA lowers to slow grouped convolutions -- on one H100 the 20-member 0.9 M-parameter
+    ring-on-peg ensemble took 36.2 s vmapped against 5.9 s member by member)."""
     epochs: int = 40
     batch_size: int = 5
     optimizer: str = "adam"
@@ -147,6 +151,7 @@ class TrainSettings:
     warmup_steps: int = 0
     final_fraction: float = 0.0
     unroll: int = 1
+    members: str = "vmap"
 
     def __post_init__(self):
         if int(self.epochs) < 1:
@@ -159,6 +164,8 @@ class TrainSettings:
             raise ValueError(f"schedule: expected constant, cosine, warmup or warmup_cosine, got {self.schedule!r}")
         if int(self.unroll) < 1:
             raise ValueError(f"unroll: expected a positive int, got {self.unroll}")
+        if self.members not in ("vmap", "map"):
+            raise ValueError(f"members: expected vmap or map, got {self.members!r}")
 
 
 class Hyper(NamedTuple):
@@ -301,6 +308,8 @@ def make_train(method: Method, net, settings: TrainSettings = TrainSettings()):
         k = hashrng.as_key(key)
         if method.kind == "deep_ensemble":
             keys = hashrng.split(k, method.members)
+            if settings.members == "map":
+                return lax.map(lambda kk: train_single(kk, data, hyper), keys)
             return jax.vmap(train_single, in_axes=(0, None, None))(keys, data, hyper)
         return train_single(k, data, hyper)
 
