@@ -1,11 +1,12 @@
-"""Benchmark: training time of the ring-on-peg deep ensemble (20 members, vmapped in ONE jitted
-``arj.uq.make_train`` call) on rendered ring-on-peg images.
+"""Benchmark: training time of the ring-on-peg deep ensemble (20 members in ONE jitted ``arj.uq.make_train``
+call; ``train.members`` of the config: "map" = one after the other, the default, or "vmap") on rendered
+ring-on-peg images. ``--members-mode`` overrides the config's.
 
 Default: the small CPU config (``configs/ringpeg.toml`` sizes: 32 x 32 images, 1,000 training images, members of
 the small CNN), ``--epochs 3``. ``--thesis-size``: ``configs/ringpeg_thesis.toml`` (128 x 128 images, 8,000
 training images, 0.90 M parameters per member), for a GPU. Train seconds are medians of ``--repeats`` calls
 after compilation (compile_s: lowering + compiling, with the persistent compilation cache on). Baseline in the
-same run: the same single-network trainer jitted once and called once per member (no vmap), ``--baseline-
+same run: the same single-network trainer jitted once and called once per member, ``--baseline-
 members`` members (default: all), timed once after a warm-up call, scaled to the ensemble size.
 
 Prints one JSON object last: device_kind, members, params_per_member, images, image_size, epochs, train_s,
@@ -36,6 +37,7 @@ def main():
     ap.add_argument("--epochs", type=int, default=3)
     ap.add_argument("--members", type=int, default=20)
     ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--members-mode", choices=("map", "vmap"), default=None, help="override train.members")
     ap.add_argument("--baseline-members", type=int, default=None, help="members timed sequentially (default all)")
     args = ap.parse_args()
 
@@ -48,7 +50,8 @@ def main():
 
     cfg_file = ROOT / "configs" / ("ringpeg_thesis.toml" if args.thesis_size else "ringpeg.toml")
     cfg = cfglib.load_config(ringpeg.RingpegConfig, cfg_file,
-                             [f"train.epochs={args.epochs}", f"deep_ensemble.members={args.members}"])
+                             [f"train.epochs={args.epochs}", f"deep_ensemble.members={args.members}"]
+                             + ([f"train.members={args.members_mode}"] if args.members_mode else []))
     d = cfg.data
     load_before = os.getloadavg()
 
@@ -115,7 +118,8 @@ def main():
         "final_train_loss_mean": float(loss[:, -1].mean()),
         "baseline": {"what": f"same network's trainer jitted once, called once per member ({nb} timed, scaled "
                              f"to {args.members})", "seq_train_s": round(seq_s, 3),
-                     "vmap_speedup": round(seq_s / train_s, 2)},
+                     "speedup_vs_separate": round(seq_s / train_s, 2)},
+        "members_mode": settings.members,
         "machine": {"cpus": os.cpu_count(), "loadavg_before": [round(x, 2) for x in load_before],
                     "loadavg_after": [round(x, 2) for x in os.getloadavg()], "jax": jax.__version__},
     }
