@@ -22,12 +22,12 @@ __all__ = [
     "planar_pose", "yaw_pose_2d", "yaw_of", "transform_points", "skew", "se3_exp", "se3_log",
     "HeightmapSpec", "Heightmap", "fuse_heightmap", "empty_heightmap", "merge_heightmaps",
     "object_mask", "object_area", "crop_to_object", "cell_centers",
-    "DEFAULT_OBJECT_THRESHOLD", "DEFAULT_MAX_DEPTH",
+    "DEFAULT_OBJECT_THRESHOLD", "DEFAULT_MAX_DEPTH", "matmul", "einsum", "HIGHEST",
 ]
 
 # Geometry runs its small matrix products at full float32 precision. On GPUs (A100, H100) XLA's default
 # lets float32 dots use TF32 (a 10-bit mantissa): a point 0.5 m from the camera then moves by ~0.3 mm and
-# depth misses MuJoCo's by > 1e-4 m on a third of the pixels (measured on an H100). The neural layers keep
+# depth missed MuJoCo's by > 1e-4 m on 29 % of the pixels (measured on an H100). The neural layers keep
 # the default precision; only poses, points and rays pass through these two.
 HIGHEST = jax.lax.Precision.HIGHEST
 
