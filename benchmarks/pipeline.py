@@ -60,14 +60,19 @@ def main(argv=None):
 
         explorer, info = guided_explorer_for(demo, GuidedSettings(), cfg.area_tolerance, progress=False)
         renderer_s = round(info["renderer_s"], 2)
-    t0 = time.perf_counter()
-    r = align_and_repeat(scene, demo, poses, "reach", cfg, explorer=explorer)
-    compile_s = time.perf_counter() - t0
-    times = []
-    for _ in range(args.repeats):
+
+    def timed_row(live_cfg):
+        """(last result, first call s (compilation included), [s] of ``--repeats`` calls after it)."""
         t0 = time.perf_counter()
-        r = align_and_repeat(scene, demo, poses, "reach", cfg, explorer=explorer)
-        times.append(time.perf_counter() - t0)
+        res = align_and_repeat(scene, demo, poses, "reach", live_cfg, explorer=explorer)
+        first_s, times = time.perf_counter() - t0, []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            res = align_and_repeat(scene, demo, poses, "reach", live_cfg, explorer=explorer)
+            times.append(time.perf_counter() - t0)
+        return res, first_s, times
+
+    r, compile_s, times = timed_row(cfg)
     row_s = statistics.median(times)
     n_dev = cfg.devices or jax.device_count()
     out = {"device": jax.devices()[0].device_kind, "devices": n_dev,
@@ -79,13 +84,7 @@ def main(argv=None):
            "yaw_err_deg_mean": float(np.mean(r.yaw_err_deg[~r.refused])), "refused": int(r.refused.sum()),
            "align_ms_per_scene": round(r.align_ms_per_scene, 3), "load_avg_1m": os.getloadavg()[0]}
     if n_dev > 1:  # the same row on one device, same process
-        one = cfg._replace(devices=1)
-        align_and_repeat(scene, demo, poses, "reach", one, explorer=explorer)
-        t1 = []
-        for _ in range(args.repeats):
-            t0 = time.perf_counter()
-            r1 = align_and_repeat(scene, demo, poses, "reach", one, explorer=explorer)
-            t1.append(time.perf_counter() - t0)
+        r1, _, t1 = timed_row(cfg._replace(devices=1))
         out["row_s_1_device"] = round(statistics.median(t1), 3)
         out["speedup_vs_1_device"] = round(out["row_s_1_device"] / row_s, 2)
         out["max_pos_err_diff_mm_vs_1_device"] = float(np.max(np.abs(r1.pos_err_mm - r.pos_err_mm)))

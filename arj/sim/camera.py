@@ -50,7 +50,8 @@ from jax import lax
 from arj.geometry import DEFAULT_MAX_DEPTH, Intrinsics, einsum
 
 __all__ = ["DepthRender", "GeomTable", "geom_table", "render_depth", "render_depth_scenes",
-           "render_geoms", "default_chunk", "DEFAULT_CHUNK", "GPU_CHUNK", "PLANE", "SPHERE", "CAPSULE", "ELLIPSOID", "BOX", "SUPPORTED_TYPES"]
+           "render_geoms", "default_chunk", "DEFAULT_CHUNK", "GPU_CHUNK",
+           "PLANE", "SPHERE", "CAPSULE", "ELLIPSOID", "BOX", "SUPPORTED_TYPES"]
 
 # mjtGeom values
 PLANE, HFIELD, SPHERE, CAPSULE, ELLIPSOID, CYLINDER, BOX, MESH, SDF = 0, 1, 2, 3, 4, 5, 6, 7, 8
@@ -64,6 +65,8 @@ DEFAULT_CHUNK = 8192  # rays per tile on CPU (a few rows of a 320 x 180 image)
 # 92,200 at 2**24 and 78,000 at 2**26 (cluttered scene: 88,500 / 68,900 / 58,800), with 5-7 bytes of XLA
 # temporaries per ray against 39-70; 8192 would run the tile loop ~7,000 times.
 GPU_CHUNK = 1 << 22
+DEFAULT_AMBIENT = 0.3
+GEOMS_PER_KERNEL = 16  # geoms fused into one kernel; the running packed minimum chains the kernels of a tile
 
 
 def default_chunk(chunk=None) -> int:
@@ -72,8 +75,6 @@ def default_chunk(chunk=None) -> int:
     if chunk is None:
         return DEFAULT_CHUNK if jax.default_backend() == "cpu" else GPU_CHUNK
     return chunk
-DEFAULT_AMBIENT = 0.3
-GEOMS_PER_KERNEL = 16  # geoms fused into one kernel; the running packed minimum chains the kernels of a tile
 
 
 class DepthRender(NamedTuple):
