@@ -22,6 +22,20 @@ vmapped FFT cross-correlation. The search has three stages:
    symmetric disk, a mug whose handle is hidden) and near 1 when the live match is as decisive as the demo's
    own shape allows (a drawer cabinet whose handles are its only asymmetry).
 
+**Map search (clutter, docs/clutter.md).** With a ``mask`` of the object of interaction in ``h_demo``
+(``component_mask``: the connected component under the start pose), ``make_align_bank`` builds a ``MapSearch``:
+the masked demo crop (the rest at table height) is the template, the object's cells dilated by
+``SUPPORT_MARGIN`` its support M. Instead of cropping the live map around all its object cells, the whole map
+is searched: (1) a global stage cross-correlates the coarse rotated templates (every ``map_stride``-th bank
+angle) with the whole coarse live map by FFT, scoring each placement by the Pearson correlation of template and
+live map under M (three correlations: M T with L, M with L and with L^2), so a flat block or a tall can scores
+~0 against a mug however high it is; (2) a local stage scores every bank angle at the best placement; (3) the
+best angle, the runner-up angle (``separation_deg`` away) and the best placement elsewhere (at least
+``MapSearch.exclusion`` away, any angle) are refined with support-weighted Gauss-Newton. ``confidence`` is as
+above (its scale ``MapSearch.self_gap``), ``score`` the refined Pearson score (low: the object is not there),
+``peak_ratio`` the rival placement's score over the best's (near 1: a second identical object). Without a mask
+the window search runs, numerically unchanged.
+
 Conventions (docs/design.md): crops are heightmap windows, column = +x, row = +y, heights in meters. Angles are
 counter-clockwise positive in the (x = column, y = row) plane, which is the world yaw about +z. Only names ending
 in ``_deg`` hold degrees.
@@ -30,7 +44,8 @@ Entry points:
 
 * ``estimate_yaw(demo, live)`` / ``make_demo_bank(demo)`` + ``estimate_yaw_with_bank(bank, live)`` on crops.
 * ``align(h_demo, h_live, spec)`` on whole maps / ``make_align_bank(h_demo, spec)`` + ``align_with_bank(bank,
-  h_live)``, and the jitted batched ``align_batch(bank, h_lives)``.
+  h_live)``, and the jitted batched ``align_batch(bank, h_lives)``; ``make_align_bank(..., mask=...)`` for the map
+  search, ``component_mask(h, spec, xy)`` for the click-free mask.
 
 Bad input: when the inputs are concrete arrays, empty maps (no object cell), shape mismatches and NaN/inf raise
 ``ValueError``. Inside ``jax.jit`` / ``jax.vmap`` the values are traced and cannot raise: there non-finite cells
@@ -48,12 +63,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from arj.geometry import DEFAULT_OBJECT_THRESHOLD, HeightmapSpec, is_concrete, matmul, planar_pose
+from arj.geometry import DEFAULT_OBJECT_THRESHOLD, HeightmapSpec, cell_centers, is_concrete, matmul, planar_pose
 
 __all__ = [
-    "YawEstimate", "Alignment", "DemoBank", "AlignBank",
+    "YawEstimate", "Alignment", "DemoBank", "AlignBank", "MapSearch", "SEARCHES",
     "make_demo_bank", "estimate_yaw_with_bank", "estimate_yaw",
-    "make_align_bank", "align_with_bank", "align", "align_batch",
+    "make_align_bank", "align_with_bank", "align", "align_batch", "component_mask",
     "rotate_image", "sample_cubic", "XLA_CPU_OPTIONS",
 ]
 
@@ -140,7 +155,13 @@ class Alignment(NamedTuple):
         ``dx, dy = c_live - R @ c_demo`` for any matching pair of object points; NOT the displacement of the
         object's centre (that is ``T @ c_demo - c_demo``).
       dyaw_deg: yaw of ``T`` in degrees, CCW about +z, in [-180, 180).
-      score, confidence, angles_deg, scores, valid: as in ``YawEstimate``.
+      score, confidence, angles_deg, scores, valid: as in ``YawEstimate``. With the map search (a bank made
+        with a ``mask``): ``score`` is the normalised correlation over the template's support (the object's
+        cells, dilated) at the refined pose, and ``scores`` / ``angles_deg`` the coarse score curve at the best
+        placement over the map search's angles.
+      peak_ratio: float32, map search only (0 for the window search): refined score of the best placement
+        whose centre is at least ``MapSearch.exclusion`` from the best one's, over the best one's score --
+        near 1 when a second identical object lies on the table, 0 when no other placement is possible.
     """
 
     T: jax.Array
@@ -152,6 +173,7 @@ class Alignment(NamedTuple):
     angles_deg: jax.Array
     scores: jax.Array
     valid: jax.Array
+    peak_ratio: jax.Array = 0.0
 
 
 @partial(jax.tree_util.register_dataclass,
@@ -189,20 +211,67 @@ class DemoBank:
     blur_px: tuple
 
 
-@partial(jax.tree_util.register_dataclass, data_fields=["bank", "demo_center"],
+SEARCHES = ("window", "map")   # make_align_bank(search=...)
+
+
+@partial(jax.tree_util.register_dataclass,
+         data_fields=["g_fft", "g_stats", "g_angles_deg", "l_mt", "l_m", "l_stats", "support", "self_gap",
+                      "exclusion"],
+         meta_fields=["factor", "pad", "coarse_shape", "local_factor"])
+@dataclasses.dataclass(frozen=True)
+class MapSearch:
+    """What the map search (``make_align_bank(mask=...)``) reuses for every live map (a pytree).
+
+    The template is the masked demo crop T, its support M the object's cells dilated by ``SUPPORT_MARGIN``
+    (0..1 after rotation). Scores are the weighted Pearson correlation of T and the live map L under M.
+    Data (``G`` global angles, ``A`` bank angles, ``(P, Q)`` the zero-padded coarse map size, ``m`` the
+    bank's coarse side):
+      g_fft: complex64[2, G, P, Q // 2 + 1] conjugated rfft2 of the coarse rotated M * T and M (the latter
+        correlated with L and with L^2), at every ``stride``-th bank angle: the global stage over the whole map.
+      g_stats: float32[3, G] per global angle: sum M, mean of T under M, norm of (T - mean) under M.
+      g_angles_deg: float32[G] the global stage's angles (degrees).
+      l_mt, l_m: float32[A, m, m] M * T and M at every bank angle on the bank's coarse grid (the local stage:
+        the score curve over all bank angles at the best placement); l_stats: float32[3, A] as ``g_stats``.
+      support: float32[n, n] the support in the demo crop (1 inside), which weights the refinement and its score.
+      self_gap: float32 scalar, ``DemoBank.self_gap`` measured with these scores (the scale of ``confidence``).
+      exclusion: float32 scalar, global coarse cells: two placements closer than this are the same placement
+        (half the object's radius, at least 2 coarse cells).
+    Static: ``factor`` (full cells per global coarse cell), ``pad`` (P, Q), ``coarse_shape`` (rows, cols of the
+    global coarse live map), ``local_factor`` (the bank's coarse factor).
+    """
+
+    g_fft: jax.Array
+    g_stats: jax.Array
+    g_angles_deg: jax.Array
+    l_mt: jax.Array
+    l_m: jax.Array
+    l_stats: jax.Array
+    support: jax.Array
+    self_gap: jax.Array
+    exclusion: jax.Array
+    factor: int
+    pad: tuple
+    coarse_shape: tuple
+    local_factor: int
+
+
+@partial(jax.tree_util.register_dataclass, data_fields=["bank", "demo_center", "search"],
          meta_fields=["spec", "window"])
 @dataclasses.dataclass(frozen=True)
 class AlignBank:
     """A ``DemoBank`` of the demo map's object window plus where that window sits in the world.
 
     ``demo_center``: float32[2] world (x, y) in meters of the window's centre; ``window``: its size in cells
-    (square, static); ``spec``: the ``HeightmapSpec`` both maps share (static).
+    (square, static); ``spec``: the ``HeightmapSpec`` both maps share (static); ``search``: None for the
+    window search (crop each live map around its object cells' centroid: an object alone on the table) or a
+    ``MapSearch`` (search the object's template over the whole live map: a cluttered table).
     """
 
     bank: DemoBank
     demo_center: jax.Array
     spec: HeightmapSpec
     window: int
+    search: MapSearch | None = None
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -528,8 +597,13 @@ CONFIDENCE_FLOOR = 0.005  # score gap below which a shape counts as symmetric wh
 def _coarse_confidence(bank: DemoBank, scores):
     """Score-curve confidence ``(S1 - S2) / max(S1 - median, 0.05 S1)`` of the coarse stage (S2: best score at
     least ``separation_deg`` from the best), and the coarse gap S1 - S2."""
+    return _curve_confidence(bank.angles_deg, scores, bank.separation_deg)
+
+
+def _curve_confidence(angles_deg, scores, separation_deg):
+    """``_coarse_confidence`` of a score curve ``scores`` [A] over ``angles_deg`` [A]."""
     k1 = jnp.argmax(scores)
-    far = jnp.abs(_wrap_deg(bank.angles_deg - bank.angles_deg[k1])) >= bank.separation_deg
+    far = jnp.abs(_wrap_deg(angles_deg - angles_deg[k1])) >= separation_deg
     s1 = scores[k1]
     s2 = jnp.where(jnp.any(far), jnp.max(jnp.where(far, scores, -jnp.inf)), jnp.min(scores))
     den = jnp.maximum(jnp.maximum(s1 - jnp.median(scores), 0.05 * s1), _EPS)
@@ -553,22 +627,29 @@ def _confidence_refined(bank: DemoBank, s_best, s_other):
     return jnp.clip((s_best - s_other) / den, 0.0, 1.0)
 
 
-def _gauss_newton_level(T, J, I, theta, tx, ty, iters):
+def _gauss_newton_level(T, J, I, theta, tx, ty, iters, W=None):
     """Inverse-compositional Gauss-Newton of (theta, tx, ty) on one level (t in this level's cells).
 
     Returns (theta, tx, ty, Iw) with ``Iw`` the live image resampled at the returned pose. The resampled
     image travels in the loop carry on purpose: as a loop value it is materialised once, whereas XLA:CPU
     would otherwise re-evaluate the 16-tap cubic gather inside every reduction that reads it (~5x slower).
+    ``W``: None, or float [n, n] weights in the template frame (the map search's support: cells outside the
+    object's dilated mask, where distractors may stand, do not count).
     """
     Jt = J.T                                                                   # [3, N]
+    Wf = None if W is None else W.reshape(-1)
 
     def body(_, state):
         theta, tx, ty, Iw = state
         r = (Iw - T).reshape(-1)
+        if Wf is not None:
+            r = r * Wf
         # Huber weights, scale from the mean absolute residual of the non-empty cells
         a = jnp.abs(r)
         scale = 1.5 * jnp.sum(a) / (jnp.sum(a > 0) + 1.0) + 1e-6
         w = jnp.where(a <= scale, 1.0, scale / (a + _EPS))
+        if Wf is not None:
+            w = w * Wf
         Jw = Jt * w[None]
         Hm = matmul(Jw, J)
         g = matmul(Jw, r)
@@ -585,17 +666,28 @@ def _gauss_newton_level(T, J, I, theta, tx, ty, iters):
     return jax.lax.fori_loop(0, iters, body, (theta, tx, ty, _warp(I, theta, tx, ty)))
 
 
-def _refine(bank: DemoBank, live_p, start):
+def _refine(bank: DemoBank, live_p, start, support=None):
     """Coarse-to-fine Gauss-Newton from ``start`` = (theta, tx, ty); returns (theta, tx, ty, score) with the
-    normalised correlation at the refined pose on the full-resolution (lightly blurred) crops."""
+    normalised correlation at the refined pose on the full-resolution (lightly blurred) crops. ``support``:
+    None, or float [n, n] (the map search's support in the demo crop): residuals and the score count only
+    there."""
     n = live_p.shape[0]
     theta, tx, ty = start[0], start[1], start[2]
+    W = None
     for T, J, iters, b in zip(bank.templates, bank.jacobians, bank.iterations, bank.blur_px):
         g = n // T.shape[0]
         I = _blur(_downsample(live_p, g), b)
-        theta, tx_g, ty_g, Iw = _gauss_newton_level(T, J, I, theta, tx / g, ty / g, iters)
+        W = None if support is None else (_downsample(support, g) > 0).astype(jnp.float32)
+        theta, tx_g, ty_g, Iw = _gauss_newton_level(T, J, I, theta, tx / g, ty / g, iters, W)
         tx, ty = tx_g * g, ty_g * g
-    score = jnp.sum(Iw * T) / (jnp.sqrt(jnp.sum(Iw * Iw) * jnp.sum(T * T)) + _EPS)
+    if W is None:
+        score = jnp.sum(Iw * T) / (jnp.sqrt(jnp.sum(Iw * Iw) * jnp.sum(T * T)) + _EPS)
+    else:   # the weighted Pearson correlation under the support (the map search's score)
+        w = jnp.maximum(jnp.sum(W), 1.0)
+        di, dt = Iw - jnp.sum(W * Iw) / w, T - jnp.sum(W * T) / w
+        vt = jnp.sum(W * dt * dt)
+        vi = jnp.maximum(jnp.sum(W * di * di), _SCORE_FLOOR * vt)
+        score = jnp.sum(W * di * dt) / (jnp.sqrt(vi * vt) + _EPS)
     return jnp.stack([theta, tx, ty, score])
 
 
@@ -738,7 +830,8 @@ def _auto_window(h, threshold):
 
 
 def make_align_bank(h_demo, spec: HeightmapSpec, *, window: int | None = None,
-                    threshold: float = DEFAULT_OBJECT_THRESHOLD, **bank_kwargs) -> AlignBank:
+                    threshold: float = DEFAULT_OBJECT_THRESHOLD, mask=None, search: str | None = None,
+                    map_stride: int = 2, **bank_kwargs) -> AlignBank:
     """Precompute everything ``align_with_bank`` needs from the demo map (once per demo).
 
     Args:
@@ -747,11 +840,43 @@ def make_align_bank(h_demo, spec: HeightmapSpec, *, window: int | None = None,
       window: square crop size in cells (multiple of 8) used for both maps; default from the demo object's
         extent (its diameter * 1.15 + 12 cells, rounded up to a multiple of 8).
       threshold: m; cells higher than this are object (mask for cropping).
+      mask: None, or bool[rows, cols] the object of interaction in ``h_demo`` (e.g. ``component_mask``): the
+        template is ``h_demo`` inside the mask and the table height (0) outside it.
+      search: ``"window"`` (the default without ``mask``: each live map is cropped around the centroid of all
+        its object cells -- right for an object alone on the table; exactly the search of earlier versions) or
+        ``"map"`` (the default with ``mask``: the template, at every ``map_stride``-th bank angle, is
+        cross-correlated with the whole live map by FFT, normalised by the live energy under its support, so
+        other objects compete only through their shape; the best placement, the runner-up angle there and the
+        best placement elsewhere are refined -- see ``Alignment.peak_ratio``). ``"map"`` without a mask uses
+        every object cell of ``h_demo``.
+      map_stride: the map search's angles are every ``map_stride``-th bank angle (2: every 2 deg by default).
       **bank_kwargs: passed to ``make_demo_bank`` (``n_angles``, ``max_angle_deg``, ...).
     Raises:
-      ValueError for a shape mismatch, NaN/inf or an empty demo (concrete inputs).
+      ValueError for a shape mismatch, NaN/inf or an empty demo (concrete inputs), a mask that is not a
+      bool[rows, cols] covering an object cell, or a bad ``search`` / ``map_stride``.
     """
     _check_map("h_demo", h_demo, spec)
+    search = ("window" if mask is None else "map") if search is None else search
+    if search not in SEARCHES:
+        raise ValueError(f"search={search!r}: expected one of {list(SEARCHES)}")
+    if isinstance(map_stride, bool) or not isinstance(map_stride, (int, np.integer)) or map_stride < 1:
+        raise ValueError(f"map_stride={map_stride!r}: expected a positive integer (every k-th bank angle)")
+    if mask is not None or search == "map":
+        if not is_concrete(h_demo, mask):
+            raise ValueError("make_align_bank with a mask or search='map' needs concrete arrays (build the bank "
+                             "outside jit)")
+        hd = _check_crop("h_demo", h_demo, threshold)
+        if mask is None:
+            mask = hd > threshold
+        mask = np.asarray(mask)
+        if mask.shape != spec.shape or mask.dtype != bool:
+            raise ValueError(f"mask.shape={mask.shape}, dtype={mask.dtype}: expected bool{list(spec.shape)} "
+                             "(the object of interaction in h_demo)")
+        mask = mask & (hd > threshold)
+        if not mask.any():
+            raise ValueError(f"mask covers no object cell of h_demo (above threshold={threshold} m): expected "
+                             "the object of interaction's cells")
+        h_demo = np.where(mask, hd, 0.0).astype(np.float32)
     if is_concrete(h_demo):
         hd = _check_crop("h_demo", h_demo, threshold)
         if window is None:
@@ -766,7 +891,276 @@ def make_align_bank(h_demo, spec: HeightmapSpec, *, window: int | None = None,
     r0, c0 = _window_start(hd, window, threshold)
     crop = _window(hd, r0, c0, window)
     bank = make_demo_bank(crop, size=window, threshold=threshold, **bank_kwargs)
-    return AlignBank(bank=bank, demo_center=_window_center(spec, r0, c0, window), spec=spec, window=window)
+    ms = None
+    if search == "map":
+        ms = _make_map_search(bank, np.asarray(hd) > threshold, int(r0), int(c0), spec, int(map_stride))
+    return AlignBank(bank=bank, demo_center=_window_center(spec, r0, c0, window), spec=spec, window=window,
+                     search=ms)
+
+
+SUPPORT_MARGIN = 0.006   # m: the map search's support is the object's mask dilated by this (>= 2 cells)
+_SCORE_FLOOR = 0.05      # live energy under the support counts as at least this fraction of the template's
+
+
+def _dilate_np(m, k):
+    if k <= 0:
+        return m
+    p = np.pad(m, k)
+    out = np.zeros_like(m)
+    for dy in range(-k, k + 1):
+        for dx in range(-k, k + 1):
+            out |= p[k + dy:k + dy + m.shape[0], k + dx:k + dx + m.shape[1]]
+    return out
+
+
+def _stats(mt, m):
+    """(sum M, mean of T under M, norm of T - mean under M) per leading index of M * T and M [..., a, b]."""
+    w = jnp.sum(m, axis=(-2, -1))
+    t = jnp.where(m > 0, mt / jnp.maximum(m, _EPS), 0.0)
+    mu = jnp.sum(mt, axis=(-2, -1)) / jnp.maximum(w, _EPS)
+    var = jnp.sum(m * (t - mu[..., None, None]) ** 2, axis=(-2, -1))
+    return jnp.stack([w, mu, jnp.sqrt(var)])
+
+
+@_jit(static_argnames=("f", "fl", "P", "Q"))
+def _build_map_arrays(demo_p, support_p, g_rad, l_rad, *, f, fl, P, Q):
+    def one(a, g):
+        m = jnp.clip(_downsample(_rotate(support_p, a), g), 0.0, 1.0)
+        return _downsample(_rotate(demo_p, a), g) * m, m
+
+    MT, M = jax.lax.map(lambda a: one(a, f), g_rad, batch_size=24)            # [G, mg, mg]
+    mg = MT.shape[-1]
+    pad = ((0, 0), (0, P - mg), (0, Q - mg))
+    g_fft = jnp.conj(jnp.fft.rfft2(jnp.stack([jnp.pad(MT, pad), jnp.pad(M, pad)])))
+    LMT, LM = jax.lax.map(lambda a: one(a, fl), l_rad, batch_size=24)          # [A, m, m]
+    return g_fft, _stats(MT, M), LMT, LM, _stats(LMT, LM)
+
+
+def _make_map_search(bank: DemoBank, obj, r0: int, c0: int, spec: HeightmapSpec, stride: int) -> MapSearch:
+    """The ``MapSearch`` of a bank built on a masked demo crop (``obj``: bool[rows, cols] the template's object
+    cells in the demo map; the crop's top-left at row ``r0``, column ``c0``)."""
+    n = bank.demo_full.shape[0]
+    k = max(2, int(math.ceil(SUPPORT_MARGIN / spec.pixel_size - 1e-9)))
+    sup = np.pad(_dilate_np(obj, k), n)[r0 + n:r0 + 2 * n, c0 + n:c0 + 2 * n].astype(np.float32)
+    f = _pow2_factor(n, 24)
+    fl = n // bank.coarse_fft.shape[1]
+    mg = n // f
+    rows, cols = spec.shape
+    Rc, Cc = -(-rows // f), -(-cols // f)
+    P, Q = 8 * math.ceil((Rc + mg) / 8), 8 * math.ceil((Cc + mg) / 8)
+    ang = np.asarray(bank.angles_deg)
+    g_fft, g_stats, l_mt, l_m, l_stats = _build_map_arrays(
+        bank.demo_full, jnp.asarray(sup), jnp.asarray(np.deg2rad(ang[::stride]), jnp.float32),
+        jnp.asarray(np.deg2rad(ang), jnp.float32), f=f, fl=fl, P=P, Q=Q)
+    ys, xs = np.nonzero(obj)
+    radius = float(np.sqrt(((ys - ys.mean()) ** 2 + (xs - xs.mean()) ** 2).max()))   # cells
+    ms = MapSearch(g_fft=g_fft, g_stats=g_stats, g_angles_deg=jnp.asarray(ang[::stride], jnp.float32), l_mt=l_mt,
+                   l_m=l_m, l_stats=l_stats, support=jnp.asarray(sup), self_gap=jnp.float32(1.0),
+                   exclusion=jnp.float32(max(0.5 * radius / f, 2.0)), factor=int(f), pad=(int(P), int(Q)),
+                   coarse_shape=(int(Rc), int(Cc)), local_factor=int(fl))
+    half = (n - 1) / 2.0
+    gap = _map_self_gap(bank, ms, bank.demo_full, jnp.float32(half), jnp.float32(half))
+    return dataclasses.replace(ms, self_gap=gap)
+
+
+@_jit
+def _map_self_gap(bank: DemoBank, ms: MapSearch, demo_p, cr, cc):
+    """The demo crop matched against itself with the map search's scores: refined best minus refined
+    runner-up (best angle >= ``separation_deg`` away), as ``DemoBank.self_gap``."""
+    S, rr, cc_ = _local_curve(bank, ms, demo_p, cr, cc, 1)
+    curve = jnp.max(S, axis=1)
+    a1 = jnp.argmax(curve)
+    sep = jnp.abs(_wrap_deg(bank.angles_deg - bank.angles_deg[a1])) >= bank.separation_deg
+    a2 = jnp.where(jnp.any(sep), jnp.argmax(jnp.where(sep, curve, -jnp.inf)), a1)
+    n = demo_p.shape[0]
+    half = (n - 1) / 2.0
+    starts = jnp.stack([jnp.stack([jnp.deg2rad(bank.angles_deg[a]), cc_[jnp.argmax(S[a])] - half,
+                                   rr[jnp.argmax(S[a])] - half]) for a in (a1, a2)])
+    ref = jax.vmap(lambda st: _refine(bank, demo_p, st, ms.support))(starts)
+    b = jnp.where(ref[1, 3] > ref[0, 3], 1, 0)
+    collapsed = jnp.abs(_wrap_deg(jnp.rad2deg(ref[1, 0] - ref[0, 0]))) < 0.5 * bank.separation_deg
+    return jnp.where(collapsed, _curve_confidence(bank.angles_deg, curve, bank.separation_deg)[1],
+                     jnp.maximum(ref[b, 3] - ref[1 - b, 3], 0.0))
+
+
+def _chunk(A, most=12):
+    return max(c for c in range(1, most + 1) if A % c == 0)
+
+
+def _pearson(s_mtl, s_ml, s_ml2, stats):
+    """Weighted Pearson correlation from the sums under M of M T L, M L and M L^2 and the template's
+    ``stats`` (sum M, mean, norm; broadcast against the sums). The live spread counts as at least
+    ``_SCORE_FLOOR`` of the template's, so a flat or empty patch scores ~0, not 0 / 0."""
+    w, mu, tn = stats[0], stats[1], stats[2]
+    num = s_mtl - mu * s_ml
+    var = s_ml2 - s_ml * s_ml / jnp.maximum(w, _EPS)
+    return num / (tn * jnp.sqrt(jnp.maximum(var, _SCORE_FLOOR * tn * tn)) + _EPS)
+
+
+def _map_stage(ms: MapSearch, h):
+    """The global stage over the whole map ``h`` [rows, cols] (finite): per template offset the best score
+    over the global angles. Returns (best [P, Q] (-1 where the template's centre is off the map), arg [P, Q]
+    int32 its global angle index, u_r [P], u_c [Q] the signed template offsets in global coarse cells)."""
+    f, (P, Q), (Rc, Cc) = ms.factor, ms.pad, ms.coarse_shape
+    G = ms.g_fft.shape[1]
+    rows, cols = h.shape
+    Lc = _downsample(jnp.pad(h, ((0, Rc * f - rows), (0, Cc * f - cols))), f)
+    Lp = jnp.pad(Lc, ((0, P - Rc), (0, Q - Cc)))
+    FL, FL2 = jnp.fft.rfft2(Lp), jnp.fft.rfft2(Lp * Lp)
+    c = _chunk(G)
+
+    def body(carry, xs):
+        best, arg = carry
+        fmt, fm, st, ia = xs
+        s_mtl = jnp.fft.irfft2(fmt * FL[None], s=(P, Q))
+        s_ml = jnp.fft.irfft2(fm * FL[None], s=(P, Q))
+        s_ml2 = jnp.fft.irfft2(fm * FL2[None], s=(P, Q))
+        S = _pearson(s_mtl, s_ml, s_ml2, st[:, :, None, None])
+        k = jnp.argmax(S, axis=0)
+        smax = jnp.max(S, axis=0)
+        upd = smax > best
+        return (jnp.where(upd, smax, best), jnp.where(upd, ia[k], arg)), None
+
+    Qh = ms.g_fft.shape[-1]
+    xs = (ms.g_fft[0].reshape(G // c, c, P, Qh), ms.g_fft[1].reshape(G // c, c, P, Qh),
+          jnp.moveaxis(ms.g_stats.reshape(3, G // c, c), 1, 0), jnp.arange(G, dtype=jnp.int32).reshape(G // c, c))
+    (best, arg), _ = jax.lax.scan(body, (jnp.full((P, Q), -1.0, jnp.float32), jnp.zeros((P, Q), jnp.int32)), xs)
+    mg = _global_side(ms)
+    ir, ic = jnp.arange(P), jnp.arange(Q)
+    u_r = jnp.where(ir <= P - mg, ir, ir - P)
+    u_c = jnp.where(ic <= Q - mg, ic, ic - Q)
+    cm = (mg - 1) / 2.0
+    ok = ((u_r + cm >= 0) & (u_r + cm <= Rc - 1))[:, None] & ((u_c + cm >= 0) & (u_c + cm <= Cc - 1))[None, :]
+    return jnp.where(ok, best, -1.0), arg, u_r, u_c
+
+
+def _global_side(ms: MapSearch) -> int:
+    """Side (global coarse cells) of the global stage's template: the window over ``factor``."""
+    return ms.support.shape[0] // ms.factor
+
+
+def _local_curve(bank: DemoBank, ms: MapSearch, h, cr, cc, q: int):
+    """Scores float32[A, (2q+1)^2] at every bank angle of the template centred at the full-resolution index
+    point (cr, cc) moved by -q..q cells of the bank's coarse grid in each direction; and the offsets (rows,
+    cols) float32[(2q+1)^2] in full cells."""
+    fl = ms.local_factor
+    n = ms.support.shape[0]
+    m = n // fl
+    half = (n - 1) / 2.0
+    r0 = jnp.round(cr - half).astype(jnp.int32) - q * fl
+    c0 = jnp.round(cc - half).astype(jnp.int32) - q * fl
+    big = n + 2 * q * fl
+    padded = jnp.pad(h, big)
+    crop = jax.lax.dynamic_slice(padded, (r0 + big, c0 + big), (big, big))
+    L = _downsample(crop, fl)                                                  # [m + 2q, m + 2q]
+    offs = [(a, b) for a in range(2 * q + 1) for b in range(2 * q + 1)]
+    subs = jnp.stack([L[a:a + m, b:b + m] for a, b in offs])                  # [(2q+1)^2, m, m]
+    hp = jax.lax.Precision.HIGHEST
+    s_mtl = jnp.einsum("amn,pmn->ap", ms.l_mt, subs, precision=hp)
+    s_ml = jnp.einsum("amn,pmn->ap", ms.l_m, subs, precision=hp)
+    s_ml2 = jnp.einsum("amn,pmn->ap", ms.l_m, subs * subs, precision=hp)
+    S = _pearson(s_mtl, s_ml, s_ml2, ms.l_stats[:, :, None])
+    # centre of sub-window (a, b) in full-resolution index coordinates
+    rr = (r0 + half).astype(jnp.float32) + jnp.asarray([a * fl for a, _ in offs], jnp.float32)
+    ccs = (c0 + half).astype(jnp.float32) + jnp.asarray([b * fl for _, b in offs], jnp.float32)
+    return S, rr, ccs
+
+
+def _align_map_core(abank: AlignBank, h_live) -> Alignment:
+    """The map search (see ``make_align_bank``): one live map [rows, cols] -> ``Alignment``."""
+    spec, n, bank, ms = abank.spec, abank.window, abank.bank, abank.search
+    h, valid = _sanitize(h_live, bank.threshold)
+    best, arg, u_r, u_c = _map_stage(ms, h)
+    Q = best.shape[1]
+    f = ms.factor
+    cm = (_global_side(ms) - 1) / 2.0
+    k1 = jnp.argmax(best.reshape(-1))
+    i1, j1 = k1 // Q, k1 % Q
+    s1c = best[i1, j1]
+    # the best placement elsewhere (centre at least `exclusion` coarse cells away), any angle
+    d2 = (u_r[:, None] - u_r[i1]) ** 2 + (u_c[None, :] - u_c[j1]) ** 2
+    far = (d2 >= ms.exclusion ** 2) & (best > 0)
+    k3 = jnp.argmax(jnp.where(far, best, -1.0).reshape(-1))
+    i3, j3 = k3 // Q, k3 % Q
+    has_rival = jnp.any(far)
+    s3c = jnp.where(has_rival, best[i3, j3], 0.0)
+
+    def centre(ur, uc):     # full-resolution index coordinates (row, col) of the template centre
+        return (ur + cm + 0.5) * f - 0.5, (uc + cm + 0.5) * f - 0.5
+
+    # the local stage: every bank angle at the best placement, its best angle and the runner-up
+    q = max(1, f // ms.local_factor)
+    r1, c1 = centre(u_r[i1], u_c[j1])
+    S, rr, cc_ = _local_curve(bank, ms, h, r1, c1, q)
+    curve = jnp.max(S, axis=1)
+    at = jnp.argmax(S, axis=1)
+    a1 = jnp.argmax(curve)
+    sep = jnp.abs(_wrap_deg(bank.angles_deg - bank.angles_deg[a1])) >= bank.separation_deg
+    a2 = jnp.where(jnp.any(sep), jnp.argmax(jnp.where(sep, curve, -jnp.inf)), a1)
+    # the rival gets the local stage too (the global stage's coarse angle can miss a small asymmetric part)
+    S3, rr3, cc3 = _local_curve(bank, ms, h, *centre(u_r[i3], u_c[j3]), q)
+    k3l = jnp.argmax(S3.reshape(-1))
+    a3, p3 = k3l // S3.shape[1], k3l % S3.shape[1]
+    ang = jnp.deg2rad(jnp.stack([bank.angles_deg[a1], bank.angles_deg[a2], bank.angles_deg[a3]]))
+    cr = jnp.stack([rr[at[a1]], rr[at[a2]], rr3[p3]]).astype(jnp.float32)
+    cc = jnp.stack([cc_[at[a1]], cc_[at[a2]], cc3[p3]]).astype(jnp.float32)
+    half = (n - 1) / 2.0
+
+    def refine_at(theta, r, c):
+        r0 = jnp.round(r - half).astype(jnp.int32)
+        c0 = jnp.round(c - half).astype(jnp.int32)
+        crop = _window(h, r0, c0, n)
+        start = jnp.stack([theta, c - (c0 + half), r - (r0 + half)])
+        return _refine(bank, crop, start, ms.support), r0, c0
+
+    ref, r0s, c0s = jax.vmap(refine_at)(ang, cr, cc)                           # [3, 4], [3], [3]
+    b = jnp.where(ref[1, 3] > ref[0, 3], 1, 0)
+    theta, tx, ty, score = ref[b, 0], ref[b, 1], ref[b, 2], ref[b, 3]
+    s_other = ref[1 - b, 3]
+    collapsed = jnp.abs(_wrap_deg(jnp.rad2deg(ref[1, 0] - ref[0, 0]))) < 0.5 * bank.separation_deg
+    conf = _confidence(dataclasses.replace(bank, self_gap=ms.self_gap), score, s_other, collapsed, curve)
+    # the rival's refined score; if its refinement slid onto the best placement, the coarse ratio stands
+    pos = jnp.stack([r0s + half + ref[:, 2], c0s + half + ref[:, 1]], -1)       # refined centres (cells)
+    slid = jnp.sum((pos[2] - pos[b]) ** 2) < (0.5 * ms.exclusion * f) ** 2
+    # (a failed refinement of the rival must not hide it: the local stage's ratio is a floor)
+    local_ratio = jnp.max(S3) / jnp.maximum(jnp.max(curve), _EPS)
+    ratio = jnp.where(slid, s3c / jnp.maximum(s1c, _EPS), ref[2, 3] / jnp.maximum(score, _EPS))
+    ratio = jnp.where(has_rival, jnp.maximum(jnp.maximum(ratio, local_ratio), 0.0), 0.0)
+    valid = valid & (s1c > 0)
+    return _alignment(abank, _window_center(spec, r0s[b], c0s[b], n), theta, tx, ty, score, conf, curve, valid,
+                      ratio)
+
+
+def component_mask(h, spec: HeightmapSpec, xy, threshold: float = DEFAULT_OBJECT_THRESHOLD):
+    """bool[rows, cols]: the connected component (8-neighbour) of object cells (above ``threshold`` m) of the
+    heightmap ``h`` float[rows, cols] (``spec.shape``, meters) that holds the cell under the world point
+    ``xy`` = (x, y) m, or, when that cell is table, the object cell nearest to it -- the click-free mark of the
+    object of interaction in a demo map (``xy``: the start pose's position, above the object). All False when
+    the map has no object cell. Non-finite cells count as table. Jittable (one ``lax.while_loop`` of 3 x 3
+    dilations); concrete bad input raises ValueError naming the argument."""
+    _check_map("h", h, spec)
+    if is_concrete(xy):
+        a = np.asarray(xy, np.float64)
+        if a.shape != (2,) or not np.all(np.isfinite(a)):
+            raise ValueError(f"xy={xy!r}: expected a finite world point (x, y) in meters")
+    return _component(jnp.asarray(h, jnp.float32), jnp.asarray(xy, jnp.float32), spec, float(threshold))
+
+
+@partial(jax.jit, static_argnums=(2, 3))
+def _component(h, xy, spec, threshold):
+    obj = jnp.isfinite(h) & (h > threshold)
+    x, y = cell_centers(spec)
+    d2 = (x[None, :] - xy[0]) ** 2 + (y[:, None] - xy[1]) ** 2
+    k = jnp.argmin(jnp.where(obj, d2, jnp.inf).reshape(-1))
+    seed = jnp.zeros(obj.size, bool).at[k].set(True).reshape(obj.shape) & obj
+
+    def grow(state):
+        m, _ = state
+        g = jax.lax.reduce_window(m, False, jax.lax.bitwise_or, (3, 3), (1, 1), "SAME") & obj
+        return g, jnp.any(g != m)
+
+    m, _ = jax.lax.while_loop(lambda st: st[1], grow, (seed, jnp.any(seed)))
+    return m
 
 
 def _align_core(abank: AlignBank, h_live) -> Alignment:
@@ -776,22 +1170,34 @@ def _align_core(abank: AlignBank, h_live) -> Alignment:
     crop = _window(h, r0, c0, window)
     theta, tx, ty, score, s_other, collapsed, scores = _estimate_padded(bank, crop)
     conf = _confidence(bank, score, s_other, collapsed, scores)
-    c_live = _window_center(spec, r0, c0, window)
-    c_demo = abank.demo_center
+    return _alignment(abank, _window_center(spec, r0, c0, window), theta, tx, ty, score, conf, scores, valid,
+                      jnp.zeros((), jnp.float32))
+
+
+def _alignment(abank: AlignBank, c_live, theta, tx, ty, score, conf, curve, valid, ratio) -> Alignment:
+    """The ``Alignment`` of an estimate in a live window centred at ``c_live`` (world x, y, m): yaw ``theta``
+    (rad) and shift ``(tx, ty)`` (cells) of the demo template about its centre ``abank.demo_center``; every
+    field zero where not ``valid``."""
+    c_demo, px = abank.demo_center, abank.spec.pixel_size
     cs, sn = jnp.cos(theta), jnp.sin(theta)
-    dx = c_live[0] + tx * spec.pixel_size - (cs * c_demo[0] - sn * c_demo[1])
-    dy = c_live[1] + ty * spec.pixel_size - (sn * c_demo[0] + cs * c_demo[1])
+    dx = c_live[0] + tx * px - (cs * c_demo[0] - sn * c_demo[1])
+    dy = c_live[1] + ty * px - (sn * c_demo[0] + cs * c_demo[1])
     zero = jnp.zeros((), jnp.float32)
     theta = jnp.where(valid, theta, zero)
     dx, dy = jnp.where(valid, dx, zero), jnp.where(valid, dy, zero)
-    T = planar_pose(dx, dy, theta)
-    return Alignment(T=T, dx=dx, dy=dy, dyaw_deg=_wrap_deg(jnp.rad2deg(theta)),
+    return Alignment(T=planar_pose(dx, dy, theta), dx=dx, dy=dy, dyaw_deg=_wrap_deg(jnp.rad2deg(theta)),
                      score=jnp.where(valid, score, zero), confidence=jnp.where(valid, conf, zero),
-                     angles_deg=bank.angles_deg, scores=jnp.where(valid, scores, 0.0), valid=valid)
+                     angles_deg=abank.bank.angles_deg, scores=jnp.where(valid, curve, 0.0), valid=valid,
+                     peak_ratio=jnp.where(valid, ratio, zero))
 
 
-_align_jit = _jit(_align_core)
-_align_batch_jit = _jit(jax.vmap(_align_core, in_axes=(None, 0)))
+def _align_any(abank: AlignBank, h_live) -> Alignment:
+    """The window search (``abank.search`` None, exactly as before the map search existed) or the map search."""
+    return _align_core(abank, h_live) if abank.search is None else _align_map_core(abank, h_live)
+
+
+_align_jit = _jit(_align_any)
+_align_batch_jit = _jit(jax.vmap(_align_any, in_axes=(None, 0)))
 
 
 def align_with_bank(abank: AlignBank, h_live) -> Alignment:
@@ -824,9 +1230,10 @@ def align(h_demo, h_live, spec: HeightmapSpec, **kwargs) -> Alignment:
     Args:
       h_demo, h_live: float[rows, cols] heightmaps of ``spec`` (meters above the table; 0 = table/unseen).
       spec: their ``HeightmapSpec``.
-      **kwargs: passed to ``make_align_bank`` (``window``, ``threshold``, ``n_angles``, ``max_angle_deg``...).
+      **kwargs: passed to ``make_align_bank`` (``window``, ``threshold``, ``n_angles``, ``max_angle_deg``, ``mask``
+        for the map search among other objects...).
     Returns:
-      ``Alignment(T, dx, dy, dyaw_deg, score, confidence, angles_deg, scores, valid)`` with
+      ``Alignment(T, dx, dy, dyaw_deg, score, confidence, angles_deg, scores, valid, peak_ratio)`` with
       ``p_live = T @ p_demo`` (world frame, yaw CCW about +z) and ``(dx, dy)`` the translation part of ``T``
       (meters, the image of the world origin; see ``Alignment``).
     Raises:

@@ -69,23 +69,28 @@ def default_out_dir(study: str) -> Path:
 
 
 def run_study(study: str, config_file: str | Path | None = None, overrides=(), out_dir: str | Path | None = None,
-              progress: bool = True, force: bool = False) -> tuple[dict, Path]:
+              progress: bool = True, force: bool = False, resume: bool = False) -> tuple[dict, Path]:
     """Resolve the config (defaults < ``config_file`` < ``overrides``), save it as ``OUT/config.toml``, run the
     study with stdout / stderr copied to ``OUT/log.txt``, make sure ``OUT/results.json`` exists. Returns
     ``(results, OUT)``. Raises ``UserError`` / ``ConfigError`` / ``OutDirError`` for bad input (before anything
     runs). ``OUT`` must be missing or empty (``arj.io.claim_out_dir``): a folder holding anything is refused
     unless ``force``, which first moves it aside to ``OUT.replaced-TIMESTAMP``; the default
-    (``default_out_dir``) takes the next free ``-2``, ``-3``, ... name instead."""
+    (``default_out_dir``) takes the next free ``-2``, ``-3``, ... name instead. ``resume``: continue the
+    interrupted run in ``out_dir`` (studies with ``check_resume``, which checks the folder first)."""
     mod, cls = study_module(study)
     cfg = load_config(cls, config_file, overrides)
-    if out_dir is None:
+    if resume:
+        if out_dir is None or force or not hasattr(mod, "check_resume"):
+            raise UserError(f"--resume: needs --out DIR, no --force, and a study that resumes (ringpeg), got {study}")
+        out = mod.check_resume(cfg, out_dir)     # before anything is written there
+    elif out_dir is None:
         out = claim_out_dir(default_out_dir(study), unique=True)
     else:
         out = claim_out_dir(out_dir, force=force)
     save_config(cfg, out / "config.toml")
     with _logging_to(out / "log.txt"):
-        print(f"arj run {study} -> {out}", file=sys.stderr)
-        results = mod.run(cfg, out_dir=out, progress=progress)
+        print(f"arj run {study} -> {out}" + (" (resumed)" if resume else ""), file=sys.stderr)
+        results = mod.run(cfg, out_dir=out, progress=progress, **({"resume": True} if resume else {}))
     if not (out / "results.json").exists():
         atomic_write_json(out / "results.json", results)
     return results, out
@@ -93,7 +98,7 @@ def run_study(study: str, config_file: str | Path | None = None, overrides=(), o
 
 def _cmd_run(args) -> int:
     results, out = run_study(args.study, args.config, args.overrides, args.out, progress=not args.quiet,
-                             force=args.force)
+                             force=args.force, resume=args.resume)
     mod, _ = study_module(args.study)
     if hasattr(mod, "summary_lines") and isinstance(results, dict):
         for line in mod.summary_lines(results):   # the study's headline (uq1d, ringpeg)
@@ -197,11 +202,20 @@ def _cmd_import(args) -> int:
         opts["frames"] = _key_values(args.frame, "--frame")
     elif args.topic or args.frame:
         raise UserError("--topic / --frame: only for the rosbag format")
+    if args.format == "lerobot":
+        opts.update(episode=0 if args.episode is None else args.episode, mapping=args.mapping)
+    elif args.episode is not None or args.mapping is not None:
+        raise UserError("--episode / --mapping: only for the lerobot format")
+    if args.twist is not None:
+        if args.format == "folder":
+            raise UserError("--twist: only for the rosbag and lerobot formats (a folder stores its twists)")
+        opts["twist"] = args.twist
     demo, rep = rec.import_recording(args.format, args.src, **opts)
     save_demo(out, demo)
     print(f"imported {args.format} {args.src}: {rep.scan_frames} of {rep.frames} depth frames in the scan "
           f"({rep.dropped} dropped: no camera pose within {args.tolerance} s), {rep.steps} interaction rows at "
-          f"{rep.control_dt} s from t = {rep.interaction_start:.3f} s, V(h_demo) = {demo.v_demo} cells")
+          f"{rep.control_dt} s from t = {rep.interaction_start:.3f} s (twists from the {rep.twist}), "
+          f"V(h_demo) = {demo.v_demo} cells")
     print(f"demo: {out}")
     return 0
 
@@ -217,7 +231,7 @@ def _cmd_export(args) -> int:
         claim_out_dir(out)        # refuses a non-empty folder or a file
         if args.format == "rosbag":
             out.rmdir()           # rosbags writes the bag folder itself
-    opts = {"frame_period": args.frame_period}
+    opts = {} if args.format == "lerobot" else {"frame_period": args.frame_period}   # lerobot: one frame rate
     if args.format == "rosbag":
         opts.update(storage=args.storage, depth_encoding=args.depth_encoding)
     path = rec.export_recording(args.format, demo, out, **opts)
@@ -263,12 +277,13 @@ def _cmd_show(args) -> int:
 
 def _add_recording_commands(sub) -> None:
     """The ``import``, ``export`` and ``show`` subcommands."""
-    formats = ("folder", "rosbag")
-    im = sub.add_parser("import", help="a recording (image folder, ROS 2 bag) -> demo.npz",
+    formats = ("folder", "rosbag", "lerobot")
+    im = sub.add_parser("import", help="a recording (image folder, ROS 2 bag, LeRobot dataset) -> demo.npz",
                         description="Import a recording as an arj.demo file (docs/recordings.md): split into the "
                         "scan and the interaction, time-synchronised, resampled to the control period, checked.")
     im.add_argument("format", choices=formats)
-    im.add_argument("src", help="the recording: an image folder (recording.json) or a bag folder")
+    im.add_argument("src", help="the recording: an image folder (recording.json), a bag folder or a LeRobot "
+                    "dataset folder (meta/info.json)")
     im.add_argument("--out", required=True, help="the demo file to write (.npz)")
     im.add_argument("--force", action="store_true", help="replace an existing --out file")
     im.add_argument("--task", help="'reach' or the object's task (default: stored in the recording)")
@@ -285,6 +300,11 @@ def _add_recording_commands(sub) -> None:
                     help="rosbag topic override, KEY in depth, info, twist, gripper, meta")
     im.add_argument("--frame", action="append", metavar="KEY=NAME",
                     help="rosbag tf frame override, KEY in world, camera, ee")
+    im.add_argument("--episode", type=int, help="lerobot: the episode_index to import (default 0)")
+    im.add_argument("--mapping", help="lerobot: a TOML file naming the features (docs/recordings.md)")
+    im.add_argument("--twist", choices=("topic", "poses"),
+                    help="rosbag / lerobot: the recorded twists or twists differentiated from the EE poses "
+                    "(default: the recorded ones when present)")
     im.set_defaults(func=_cmd_import)
 
     ex = sub.add_parser("export", help="demo.npz -> a recording (image folder, ROS 2 bag)",
@@ -325,6 +345,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--quiet", action="store_true", help="no progress output")
     r.add_argument("--force", action="store_true",
                    help="use a non-empty --out anyway: its earlier contents are first moved to OUT.replaced-TIMESTAMP")
+    r.add_argument("--resume", action="store_true",
+                   help="continue the interrupted run in --out (same config; ringpeg: finished seeds are kept)")
     r.add_argument("overrides", nargs="*", metavar="key=value",
                    help="dotted config overrides, TOML values, e.g. model.members=10 data.sizes=[20]")
     r.set_defaults(func=_cmd_run)

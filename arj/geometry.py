@@ -561,7 +561,7 @@ def apply_planar_offset(T_cur, offset):
 # ----------------------------------------------------------------------------------------------------------
 # Robust fusion of noisy depth (opt-in; docs/sensing.md): a per-cell quantile over frames, kept incrementally
 # as each cell's K highest per-frame values, despeckling, an optional per-frame depth filter, and per-frame
-# table levelling of the believed camera poses. Nothing above uses it: fuse_heightmap and friends are unchanged.
+# table levelling of the believed camera poses (the live phase's LiveConfig.fusion = "robust" / level_table).
 # ----------------------------------------------------------------------------------------------------------
 _FRAME_VALUES = ("mean", "max")
 _EDGE_MODES = ("flying", "band")

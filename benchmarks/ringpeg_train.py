@@ -1,6 +1,11 @@
 """Benchmark: training time of the ring-on-peg deep ensemble (20 members in ONE jitted ``arj.uq.make_train``
 call; ``train.members`` of the config: "map" = one after the other, the default, or "vmap") on rendered
-ring-on-peg images. ``--members-mode`` overrides the config's.
+ring-on-peg images. ``--members-mode`` overrides the config's; ``both`` times map and vmap in one run.
+
+``--method mc_dropout`` / ``mimo``: the same for the study's single networks (3.0 M parameters at the thesis'
+size): ``--members`` independent trainings of that net (training seeds) in ONE jitted call, one after the
+other (``lax.map``, "map") or batched (``jax.vmap`` over the keys, "vmap"); the baseline is the net's trainer
+called once per seed, which is what ``arj run ringpeg seeds=N`` does.
 
 Default: the small CPU config (``configs/ringpeg.toml`` sizes: 32 x 32 images, 1,000 training images, members of
 the small CNN), ``--epochs 3``. ``--thesis-size``: ``configs/ringpeg_thesis.toml`` (128 x 128 images, 8,000
@@ -17,6 +22,7 @@ compile_s, per_epoch_s, images_per_s (member-images per second), baseline, machi
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import statistics
@@ -37,7 +43,9 @@ def main():
     ap.add_argument("--epochs", type=int, default=3)
     ap.add_argument("--members", type=int, default=20)
     ap.add_argument("--repeats", type=int, default=2)
-    ap.add_argument("--members-mode", choices=("map", "vmap"), default=None, help="override train.members")
+    ap.add_argument("--members-mode", choices=("map", "vmap", "both"), default=None, help="override train.members")
+    ap.add_argument("--method", choices=("deep_ensemble", "mc_dropout", "mimo"), default="deep_ensemble",
+                    help="DE: its members; mc_dropout / mimo: --members trainings (seeds) of the one net")
     ap.add_argument("--baseline-members", type=int, default=None, help="members timed sequentially (default all)")
     args = ap.parse_args()
 
@@ -45,13 +53,15 @@ def main():
     enable_compilation_cache()
     from arj import config as cfglib
     from arj import uq
+    from arj.nn import hashrng
     from arj.experiments import _ringpeg_data as D
     from arj.experiments import ringpeg
 
     cfg_file = ROOT / "configs" / ("ringpeg_thesis.toml" if args.thesis_size else "ringpeg.toml")
     cfg = cfglib.load_config(ringpeg.RingpegConfig, cfg_file,
                              [f"train.epochs={args.epochs}", f"deep_ensemble.members={args.members}"]
-                             + ([f"train.members={args.members_mode}"] if args.members_mode else []))
+                             + ([f"train.members={args.members_mode}"] if args.members_mode in ("map", "vmap")
+                                else []))
     d = cfg.data
     load_before = os.getloadavg()
 
@@ -66,29 +76,49 @@ def main():
     labels = jnp.asarray(np.asarray(D.labels_from_offsets(off)) / ringpeg.label_scale(cfg))
     print(f"rendered {d.n_train} images {images.shape[1:]} in {render_s:.1f} s", file=sys.stderr, flush=True)
 
-    name = "deep_ensemble"
+    name = args.method
     method, net = ringpeg.method_for(cfg, name), ringpeg.net_for(cfg, name)
     settings = ringpeg.settings_for(cfg)
     hyper = ringpeg.hyper_for(cfg, name)
     data = uq.Data(images, labels)
     key = jnp.asarray([0, cfg.seed], jnp.uint32)
+    modes = ("map", "vmap") if args.members_mode == "both" else (settings.members,)
 
-    train = uq.make_train(method, net, settings)
-    t0 = time.perf_counter()
-    fn = jax.jit(train).lower(key, data, hyper).compile()
-    compile_s = time.perf_counter() - t0
-    jax.block_until_ready(fn(key, data, hyper))          # warm-up call
-    times = []
-    for _ in range(args.repeats):
+    def ensemble(mode):
+        """train(key, data, hyper) of ``args.members`` networks in one program, members run as ``mode``."""
+        s = dataclasses.replace(settings, members=mode)
+        if name == "deep_ensemble":
+            return uq.make_train(method, net, s)
+        single = uq.make_train(method, net, s)
+
+        def train(k, d, h):
+            keys = hashrng.split(hashrng.as_key(k), args.members)
+            if mode == "map":
+                return jax.lax.map(lambda kk: single(kk, d, h), keys)
+            return jax.vmap(single, in_axes=(0, None, None))(keys, d, h)
+        return train
+
+    per_mode = {}
+    for mode in modes:
         t0 = time.perf_counter()
-        params, met = jax.block_until_ready(fn(key, data, hyper))
-        times.append(time.perf_counter() - t0)
-        print(f"DE x {args.members}: train {times[-1]:.2f} s", file=sys.stderr, flush=True)
-    train_s = statistics.median(times)
-    loss = np.asarray(met["loss"])
+        fn = jax.jit(ensemble(mode)).lower(key, data, hyper).compile()
+        c_s = time.perf_counter() - t0
+        jax.block_until_ready(fn(key, data, hyper))          # warm-up call
+        times = []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            params, met = jax.block_until_ready(fn(key, data, hyper))
+            times.append(time.perf_counter() - t0)
+            print(f"{name} x {args.members} ({mode}): train {times[-1]:.2f} s", file=sys.stderr, flush=True)
+        per_mode[mode] = {"train_s": round(statistics.median(times), 3), "train_s_runs": [round(t, 3) for t in times],
+                          "compile_s": round(c_s, 3)}
+        loss = np.asarray(met["loss"])
+        del params, fn
+    train_s, compile_s = per_mode[modes[0]]["train_s"], per_mode[modes[0]]["compile_s"]
 
-    # baseline: one member's trainer, called once per member
-    one = uq.make_train(uq.deep_ensemble(1, head=method.head, loss=method.loss), net, settings)
+    # baseline: one network's trainer, called once per member
+    one_method = uq.deep_ensemble(1, head=method.head, loss=method.loss) if name == "deep_ensemble" else method
+    one = uq.make_train(one_method, net, settings)
     f1 = jax.jit(one).lower(key, data, hyper).compile()
     jax.block_until_ready(f1(key, data, hyper))
     nb = int(args.baseline_members or args.members)
@@ -100,6 +130,7 @@ def main():
     params_per_member = ringpeg.params_per_network(cfg, name)
     out = {
         "benchmark": "ringpeg_train",
+        "method": name,
         "device_kind": jax.devices()[0].device_kind,
         "backend": jax.default_backend(),
         "thesis_size": bool(args.thesis_size),
@@ -110,16 +141,17 @@ def main():
         "epochs": args.epochs,
         "batch_size": cfg.train.batch_size,
         "train_s": round(train_s, 3),
-        "train_s_runs": [round(t, 3) for t in times],
+        "train_s_runs": per_mode[modes[0]]["train_s_runs"],
         "compile_s": round(compile_s, 3),
         "per_epoch_s": round(train_s / args.epochs, 3),
         "member_images_per_s": round(args.members * d.n_train * args.epochs / train_s, 1),
         "render_s": round(render_s, 2),
-        "final_train_loss_mean": float(loss[:, -1].mean()),
+        "final_train_loss_mean": float(loss[..., -1].mean()),
         "baseline": {"what": f"same network's trainer jitted once, called once per member ({nb} timed, scaled "
                              f"to {args.members})", "seq_train_s": round(seq_s, 3),
                      "speedup_vs_separate": round(seq_s / train_s, 2)},
-        "members_mode": settings.members,
+        "members_mode": modes[0],
+        "modes": per_mode,
         "machine": {"cpus": os.cpu_count(), "loadavg_before": [round(x, 2) for x in load_before],
                     "loadavg_after": [round(x, 2) for x in os.getloadavg()], "jax": jax.__version__},
     }

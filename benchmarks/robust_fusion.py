@@ -18,14 +18,10 @@ Two parts, every number from this run (docs/sensing.md describes the sensor mode
    the hand-eye translation seen through the object's turn, ``(I - R) t``, plus the yaw of the calibration
    turning the map about the scan centre, ``w_z x t_object`` -- computed per scene from the drawn error.
 
-How part 2 maps to the real pipeline: ``arj.imitation.live`` is run unchanged except for three names it looks up
-at trace time, which this script replaces (and restores) -- exactly the one-knob switch the lead would make:
-``live.fuse_heightmap`` / ``live.empty_heightmap`` (the per-frame fusion in ``_explore_batch``, starting from an
-empty map), ``demo.fuse_heightmap`` (``make_demo``'s fusion of the demo scan, called by ``record_demo``), all three
-replaced by ``fuse_heightmap_robust`` / ``empty_robust_heightmap`` with the same arguments; for levelling,
-``live.sense_frames`` (called by ``record_demo`` and ``_explore_batch`` on every frame the robot records) is
-wrapped to pass its believed poses through ``level_camera_poses``. ``_explore_batch``'s jit cache is cleared at
-each switch. Exact depth never goes through ``sense_frames``, so "robust+level" is not run there.
+Part 2 switches the pipeline's own knobs (``arj.imitation.live.LiveConfig``): "max" = ``fusion="max"`` (as the
+reach / oneshot studies ship), "robust" = ``fusion="robust"`` with ``robust_config`` below, "robust+level" = that
+and ``level_table=True`` (each frame's believed pose levelled on the table before fusing). Exact depth is not run
+with levelling (nothing to level).
 
 Prints one JSON object. Runtime on a 2-core CPU: about 10 min for the mug at the defaults (``--scenes 8``).
 """
@@ -37,12 +33,10 @@ import math
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from arj import geometry as G
 from arj import sim
-from arj.imitation import demo as demo_mod
 from arj.imitation import live
 from arj.sim.calibration import CalibrationConfig, SensingConfig, believed_cam_poses
 from arj.sim.scan import SCAN_MAX_DEPTH
@@ -141,25 +135,10 @@ def _fuse_times(frames, intr, box, scene, args) -> dict:
 # ----------------------------------------------------------------------------------------------------------
 # part 2: align-and-repeat with the fusion switched
 # ----------------------------------------------------------------------------------------------------------
-_ORIG = {"live_fuse": live.fuse_heightmap, "live_empty": live.empty_heightmap,
-         "demo_fuse": demo_mod.fuse_heightmap, "sense": live.sense_frames}
-
-
-def use(method: str, rc: G.RobustFusionConfig, box) -> None:
-    """Switch the pipeline's fusion: "max" (as shipped), "robust", "robust+level"."""
-    live.fuse_heightmap, live.empty_heightmap = _ORIG["live_fuse"], _ORIG["live_empty"]
-    demo_mod.fuse_heightmap, live.sense_frames = _ORIG["demo_fuse"], _ORIG["sense"]
-    if method.startswith("robust"):
-        def fuse(*a, **k):
-            return G.fuse_heightmap_robust(*a, config=rc, **k)
-        live.fuse_heightmap = demo_mod.fuse_heightmap = fuse
-        live.empty_heightmap = lambda spec: G.empty_robust_heightmap(spec, rc)
-    if method.endswith("+level"):
-        def sense(sensing, depth, gray, T, intr, k):
-            d, T_b, intr_b = _ORIG["sense"](sensing, depth, gray, T, intr, k)
-            return d, G.level_camera_poses(d, intr_b, T_b, gripper_box=box, max_depth=SCAN_MAX_DEPTH), intr_b
-        live.sense_frames = sense
-    live._explore_batch.clear_cache()
+def live_config(method: str, rc: G.RobustFusionConfig, pixel: float) -> live.LiveConfig:
+    """The live settings of a method: "max" (as shipped), "robust", "robust+level"."""
+    return live.LiveConfig(pixel_size=pixel, fusion="robust" if method.startswith("robust") else "max", robust=rc,
+                           level_table=method.endswith("+level"))
 
 
 def unobservable_mm(scene, poses, sensing) -> list[float]:
@@ -186,20 +165,16 @@ def _stats(x) -> dict:
 
 
 def align_part(scene, name: str, args) -> dict:
-    cfg = live.LiveConfig(pixel_size=args.pixel)
     poses = np.asarray(sim.sample_live_poses(jax.random.PRNGKey(args.pose_seed), args.scenes, name))
-    box = jnp.asarray(scene.info.gripper.gripper_box_array())
     out = {"poses": np.round(poses, 4).tolist(), "settings": {}}
     for sname, sensing in settings(args).items():
         rows = {}
         for method in ("max", "robust") + (("robust+level",) if sensing is not None else ()):
-            use(method, robust_config(scene, sensing), box)
+            cfg = live_config(method, robust_config(scene, sensing), args.pixel)
             t0 = time.perf_counter()
-            try:
-                demo, _ = live.record_demo(scene, "reach", cfg, sensing=sensing)
-                r = live.align_and_repeat(scene, demo, poses, "reach", cfg, sensing=sensing)
-            finally:
-                use("max", None, box)
+            demo, _ = live.record_demo(scene, "reach", cfg, sensing=sensing)
+            r = live.align_and_repeat(scene, demo, poses, "reach", cfg, sensing=sensing)
+            live.clear_exploration_programs()
             ok = ~r.refused
             rows[method] = {"refused": int(r.refused.sum()), "scenes": int(len(poses)), "v_demo": int(demo.v_demo),
                             "align_pos_err_mm": _stats(r.align_pos_err_mm),

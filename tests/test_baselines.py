@@ -134,7 +134,12 @@ def test_reach_study_has_baseline_rows(tmp_path):
         assert m["yaw_err_deg_mean"] == pytest.approx(np.mean([r["yaw_err_deg"] for r in per]), rel=1e-6)
         assert m["start_pos_err_mm_mean"] == pytest.approx(np.mean([r["start_pos_err_mm"] for r in per]), rel=1e-6)
     assert o["baselines"]["bc100"]["trajectories"] == 100 and o["baselines"]["bc1"]["samples"] == TINY_BC.horizon
-    assert o["pos_err_mm_mean"] < 3.0  # the "Ours" row is unchanged
+    # the "Ours" row: its layout and numbers, unchanged by the baselines beside it
+    for k in ("pos_err_mm_mean", "pos_err_mm_std", "yaw_err_deg_mean", "yaw_err_deg_std", "refused", "scenes"):
+        assert k in o
+    assert o["scenes"] == 2 and len(o["per_scene"]) == 2
+    assert o["pos_err_mm_mean"] < 3.0
+    assert res["objects"]["mug"]["refused"] == o["refused"] and (tmp_path / "demo_mug.npz").exists()
     table = (tmp_path / "table_5_1.txt").read_text()
     for line in ("BC-1 (arj)", "BC-1 thesis", "BC-100 (arj)", "C2F (arj)", "C2F thesis", "Ours (arj)"):
         assert line in table

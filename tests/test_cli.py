@@ -114,9 +114,9 @@ def test_run_writes_config_results_figures_and_log(tmp_path, capsys):
 def test_demo_runs_its_study_and_skips_figures_without_matplotlib(tmp_path, capsys, monkeypatch):
     monkeypatch.setitem(sys.modules, "matplotlib", None)       # `import matplotlib` now raises ImportError
     out = tmp_path / "demo"
-    demo_small = ["scenes=1", "gripper.width=128", "gripper.height=72", "live.pixel_size=0.004",
-                  "guided.factor=5", "guided.pairs=64", "guided.renderer.steps=10",
-                  "guided.renderer.eval_every=5", "guided.explore.steps=30"]
+    demo_small = ["scenes=1", "gripper.width=48", "gripper.height=27", "live.pixel_size=0.01",   # the smallest
+                  "guided.factor=4", "guided.pairs=40", "guided.renderer.steps=4",               # sizes that run
+                  "guided.renderer.eval_every=2", "guided.renderer.widths=[8,8]", "guided.explore.steps=3"]
     assert cli.main(["demo", "--out", str(out), "--quiet", *demo_small]) == 0
     cap = capsys.readouterr()
     warnings = [ln for ln in cap.err.splitlines() if "matplotlib" in ln]

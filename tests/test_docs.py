@@ -22,7 +22,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 # The README's two commands for a fresh machine (Python 3.11+, no GPU).
 MAIN_JOB = "python3 -m venv .venv && . .venv/bin/activate && pip install -e '.[plot]' && arj demo"
-TEST_SUITE = "pip install -q -e '.[dev]' && python -m pytest -q -n 2"
+TEST_SUITE = "pip install -q -e '.[dev]' && python -m pytest -q -n 2 --dist loadfile"
 README_MAX_LINES = 260
 
 # ---------------------------------------------------------------------------------------------------------

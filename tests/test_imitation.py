@@ -1,14 +1,12 @@
-"""Align-and-repeat end to end on small configs: experts, demo recording, live alignment, replay, refusal,
-and the reach / oneshot studies' result layout."""
+"""Align-and-repeat end to end on small configs: experts, demo recording, live alignment, replay and refusal
+(the reach and oneshot studies' result layouts are checked with their baselines: tests/test_baselines.py)."""
 import dataclasses
-import json
 
 import jax
 import numpy as np
 import pytest
 
 from arj import sim
-from arj.config import load_config
 from arj.geometry import se3_exp
 from arj.imitation.experts import Segment, expert_actions, segments_to_actions
 from arj.imitation.live import LiveConfig, align_and_repeat, record_demo
@@ -134,21 +132,8 @@ def test_scene_keys_depend_on_the_name_not_the_list():
     assert not np.array_equal(full["mug"], split_keys(1, ("mug",))["mug"])
 
 
-def test_reach_study_results_layout(tmp_path):
-    from arj.experiments import reach
-
-    cfg = load_config(reach.ReachConfig, None, ["objects=['mug']", "scenes=2", "baselines=[]", "gripper.width=128",
-                                                 "gripper.height=72", "live.pixel_size=0.004",
-                                                 "explorer=scan"])
-    res = reach.run(cfg, tmp_path, progress=False)
-    saved = json.loads((tmp_path / "results.json").read_text())
-    o = saved["objects"]["mug"]
-    for k in ("pos_err_mm_mean", "pos_err_mm_std", "yaw_err_deg_mean", "yaw_err_deg_std", "refused", "scenes"):
-        assert k in o
-    assert o["scenes"] == 2 and len(o["per_scene"]) == 2
-    assert o["pos_err_mm_mean"] < 3.0
-    assert (tmp_path / "demo_mug.npz").exists() and (tmp_path / "table_5_1.txt").exists()
-    assert res["objects"]["mug"]["refused"] == o["refused"]
+# The reach study's results layout (keys, per-scene records, files) is checked with its baseline rows in
+# tests/test_baselines.py::test_reach_study_has_baseline_rows: one run of the study for both.
 
 
 _SHARDED_SCRIPT = r'''

@@ -1,6 +1,8 @@
 """Demos in and out of recordings (arj.imitation.recordings, docs/recordings.md): a simulated demo exported as an
-image folder and as ROS 2 bags (MCAP / sqlite3), imported back, and replayed by align_and_repeat in 3 live
-scenes; then bad recordings, each refused with one error naming the file / topic / field."""
+image folder, as ROS 2 bags (MCAP / sqlite3) and as a LeRobot v3.0 dataset, imported back, and replayed by
+align_and_repeat in 3 live scenes; twists differentiated from EE poses; lens distortion undone; then bad
+recordings, each refused with one error naming the file / topic / field. (LeRobot's own bad input, on a
+small synthetic dataset: tests/test_recordings_lerobot.py.)"""
 import dataclasses
 import json
 import shutil
@@ -30,7 +32,8 @@ def rec(tmp_path_factory):
     root = tmp_path_factory.mktemp("rec")
     paths = {"folder": R.export_folder(demo, root / "folder"),
              "mcap": R.export_rosbag(demo, root / "bag_mcap", storage="mcap"),
-             "sqlite": R.export_rosbag(demo, root / "bag_sqlite", storage="sqlite3", depth_encoding="32FC1")}
+             "sqlite": R.export_rosbag(demo, root / "bag_sqlite", storage="sqlite3", depth_encoding="32FC1"),
+             "lerobot": R.export_lerobot(demo, root / "lerobot")}
     return scene, demo, root, paths
 
 
@@ -49,7 +52,7 @@ def _agree(a, b):
 def test_round_trip_replays_the_same(rec):
     scene, demo, root, paths = rec
     back = {"folder": R.import_folder(paths["folder"]), "mcap": R.import_rosbag(paths["mcap"]),
-            "sqlite": R.import_rosbag(paths["sqlite"])}
+            "sqlite": R.import_rosbag(paths["sqlite"]), "lerobot": R.import_lerobot(paths["lerobot"])}
     mm = _mm(demo)
     for name, (d, rep) in back.items():
         assert rep == R.ImportReport(36, 36, 0, demo.actions.shape[0], demo.control_dt, rep.interaction_start), name
@@ -57,7 +60,7 @@ def test_round_trip_replays_the_same(rec):
         np.testing.assert_array_equal(d.X_demo_start, demo.X_demo_start)
         np.testing.assert_array_equal(d.actions, demo.actions)
         assert (d.task, d.control_dt, d.spec, d.intrinsics) == (demo.task, demo.control_dt, demo.spec, demo.intrinsics)
-        ref = demo if name == "sqlite" else mm    # 32FC1 is lossless; 16UC1 / PNG round to the millimetre
+        ref = demo if name == "sqlite" else mm    # 32FC1 is lossless; 16UC1 / PNGs round to the millimetre
         np.testing.assert_array_equal(d.depths, ref.depths)
         np.testing.assert_array_equal(d.h_demo, ref.h_demo)
     # the re-imported file survives the .npz format too
@@ -205,9 +208,19 @@ def _bad_bag(case):
             mm = np.frombuffer(msg.data.tobytes(), "<u2").astype("<f4")
             msg = dataclasses.replace(msg, encoding="32FC1", step=4 * msg.width, data=mm.view(np.uint8).copy())
         if case == "distortion" and topic == R.ROS_TOPICS["info"]:
-            msg = dataclasses.replace(msg, d=np.array([0.1, 0, 0, 0, 0.0]))
+            msg = dataclasses.replace(msg, distortion_model="fov", d=np.array([0.1, 0, 0, 0, 0.0]))
+        if case == "distortion_count" and topic == R.ROS_TOPICS["info"]:
+            msg = dataclasses.replace(msg, d=np.array([0.1, 0, 0.0]))
+        if case == "rectified" and topic == R.ROS_TOPICS["info"]:
+            c, s_ = np.cos(0.1), np.sin(0.1)
+            msg = dataclasses.replace(msg, d=np.array([0.1, 0, 0, 0, 0.0]),
+                                      r=np.array([c, -s_, 0, s_, c, 0, 0, 0, 1.0]))
         if case == "no_twist" and topic == R.ROS_TOPICS["twist"]:
             return []
+        if case == "no_ee_pose" and topic == "/tf" and msg.transforms[0].child_frame_id == R.ROS_FRAMES["ee"]:
+            state.append(1)
+            if len(state) == 10:
+                return []                              # the EE pose at the start of interaction row 9
         if case == "twist_frame" and topic == R.ROS_TOPICS["twist"]:
             msg = dataclasses.replace(msg, header=dataclasses.replace(msg.header, frame_id="world"))
         if case == "backwards" and topic == R.ROS_TOPICS["twist"] and not state:
@@ -223,16 +236,103 @@ def _bad_bag(case):
 @pytest.mark.parametrize("case, pattern", [
     ("rgb8", r"topic '/camera/depth/image_rect_raw' message 0: unknown depth encoding 'rgb8'"),
     ("mm_as_m", r"topic '/camera/depth/image_rect_raw': median depth reading .* m with depth unit 'm \(32FC1\)'"),
-    ("distortion", r"topic '/camera/depth/camera_info': distortion_model 'plumb_bob' with d = \[0.1"),
+    ("distortion", r"topic '/camera/depth/camera_info': distortion_model 'fov' with d = \[0.1.*undistorts "
+                   r"\['equidistant', 'plumb_bob', 'rational_polynomial'\] only"),
+    ("distortion_count", r"camera_info': distortion_model 'plumb_bob' with 3 coefficients .*expected 4 or 5"),
+    ("rectified", r"camera_info': rectification rotation R = .*expected the identity"),
     ("no_twist", r"missing topic '/ee/twist' \(twist\)"),
+    ("no_ee_pose", r"end-effector poses: no end-effector pose within 0.005 s of t = .* \(interaction row 9"),
     ("twist_frame", r"twist in frame 'world': expected the end-effector frame 'ee_link'"),
     ("backwards", r"twists: timestamps do not increase"),
     ("gap", r"twists: gap of 0.55 s before interaction row"),
 ])
 def test_bag_refuses(rec, tmp_path, case, pattern):
     bag = _rewrite(rec[3]["mcap"], tmp_path / case, _bad_bag(case))
+    opts = {"no_twist": {"twist": "topic"}, "no_ee_pose": {"twist": "poses"}}.get(case, {})
     with pytest.raises(R.RecordingError, match=pattern):
-        R.import_rosbag(bag)
+        R.import_rosbag(bag, **opts)
+
+
+def test_twists_from_poses_without_a_twist_topic(rec, tmp_path):
+    """A bag without the TwistStamped topic (an arm driver that publishes poses only) imports to the same
+    actions: the body twists are differentiated from the world -> EE tf at the control period."""
+    _, demo, _, paths = rec
+    assert np.abs(demo.actions[:, :6]).max(axis=0)[[2, 5]].min() > 0.1   # it moves and turns: the check means something
+    bag = R.export_rosbag(demo, tmp_path / "poses_only", twist_topic=False)
+    d, rep = R.import_rosbag(bag)
+    assert (rep.twist, rep.steps, rep.scan_frames, rep.dropped) == ("poses", demo.actions.shape[0], 36, 0)
+    err = np.abs(d.actions - demo.actions).max(axis=0)
+    assert err.max() < 1e-5, err                   # m/s, rad/s: float32 se3_log of the steps
+    np.testing.assert_array_equal(d.X_demo_start, demo.X_demo_start)
+    np.testing.assert_array_equal(d.h_demo, _mm(demo).h_demo)
+    with pytest.raises(R.RecordingError, match=r"missing topic '/ee/twist' \(twist\)"):
+        R.import_rosbag(bag, twist="topic")
+    d2, rep2 = R.import_rosbag(paths["mcap"], twist="poses")     # the topic is there but poses are asked for
+    assert rep2.twist == "poses" and np.abs(d2.actions - d.actions).max() == 0
+    d3, rep3 = R.import_lerobot(paths["lerobot"], mapping={"twist": ""})   # a dataset without a velocity feature
+    assert rep3.twist == "poses" and np.abs(d3.actions - demo.actions).max() < 1e-5
+    # the comparison can fail: the world-frame twist (facing down, y and z flip) is told apart
+    R_ee = demo.X_demo_start[:3, :3].astype(np.float64)
+    world = np.concatenate([d.actions[:, :3] @ R_ee.T, d.actions[:, 3:6] @ R_ee.T, d.actions[:, 6:]], axis=1)
+    assert np.abs(world - demo.actions).max() > 0.1
+
+
+def test_lerobot_split_and_resample(rec):
+    _, demo, _, paths = rec
+    d, rep = R.import_lerobot(paths["lerobot"], scan_frames=20)
+    assert (rep.frames, rep.scan_frames, rep.steps) == (36, 20, demo.actions.shape[0])
+    np.testing.assert_array_equal(d.T_world_cam, demo.T_world_cam[:20])
+    d, rep = R.import_lerobot(paths["lerobot"], control_dt=0.1)     # resampled: every other row, held
+    assert (rep.steps, rep.control_dt, d.control_dt) == (41, 0.1, 0.1)
+    np.testing.assert_array_equal(d.actions, demo.actions[list(range(0, 80, 2)) + [79]])
+
+
+def test_bag_undistorts_a_distorted_depth_camera(rec, tmp_path):
+    _, demo, _, paths = rec
+    D = [-0.08, 0.02, 0.0, 0.0, 0.0]
+
+    def lens(topic, msg, t):
+        return [(topic, dataclasses.replace(msg, d=np.array(D)) if topic == R.ROS_TOPICS["info"] else msg, t)]
+    bag = _rewrite(paths["mcap"], tmp_path / "distorted", lens)
+    d, rep = R.import_rosbag(bag)
+    mm = _mm(demo).depths
+    want = R.undistort_depth(mm, demo.intrinsics.K, D, "plumb_bob")
+    assert rep.scan_frames == 36 and d.intrinsics == demo.intrinsics
+    np.testing.assert_array_equal(d.depths, want)
+    assert (d.depths != mm).mean() > 0.01            # the lens model was applied, not ignored (mostly flat table)
+
+
+@pytest.mark.parametrize("model, D", [
+    ("plumb_bob", [-0.25, 0.08, 0.001, -0.002, 0.0]),
+    ("rational_polynomial", [-0.2, 0.05, 0.001, 0.001, 0.0, 0.1, 0.02, 0.0]),
+    ("equidistant", [0.05, -0.02, 0.01, 0.0]),
+])
+def test_undistort_depth_within_a_pixel(model, D):
+    """A synthetic depth image (6-pixel blocks of random depth: edges everywhere), distorted through the lens
+    model, is undistorted back: each pixel holds the value of the ideal image at most one pixel away, and no
+    value is interpolated across an edge."""
+    h, w = 72, 96
+    K = np.array([[80.0, 0, 47.5], [0, 80.0, 35.5], [0, 0, 1]])
+    ideal = np.repeat(np.repeat(np.random.default_rng(0).uniform(0.3, 0.9, (h // 6, w // 6)), 6, 0), 6, 1)
+    ideal = ideal.astype(np.float32)
+    # the real lens' pixel p sees what the pinhole camera K sees at undistort(p)
+    uv = np.stack(np.meshgrid(np.arange(w), np.arange(h)), -1).reshape(-1, 1, 2).astype(np.float64)
+    Dn = np.array(D)
+    und = (cv2.fisheye.undistortPoints(uv, K, Dn[:, None], P=K) if model == "equidistant"
+           else cv2.undistortPoints(uv, K, Dn, P=K)).reshape(h, w, 2)
+    ui, vi = np.round(und[..., 0]).astype(int), np.round(und[..., 1]).astype(int)
+    inside = (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
+    distorted = np.where(inside, ideal[vi.clip(0, h - 1), ui.clip(0, w - 1)], 0).astype(np.float32)
+    back = R.undistort_depth(distorted[None], K, D, model)[0]
+
+    pad = np.pad(ideal, 1, mode="edge")
+    near = np.stack([pad[1 + dy:1 + dy + h, 1 + dx:1 + dx + w] for dy in (-1, 0, 1) for dx in (-1, 0, 1)])
+    core = (slice(8, -8), slice(8, -8))
+    assert np.any(near == back[None], axis=0)[core].all()
+    assert not np.any(near == distorted[None], axis=0)[core].all()      # the distortion moves pixels further
+    assert set(np.unique(back).tolist()) <= set(np.unique(ideal).tolist()) | {0.0}   # nearest, never blended
+    with pytest.raises(R.RecordingError, match=r"distortion_model 'fov' with d = \[0.1\]: arj undistorts"):
+        R.undistort_depth(distorted, K, [0.1], "fov")
 
 
 def test_cli_import_export(rec, tmp_path, capsys):
@@ -244,6 +344,18 @@ def test_cli_import_export(rec, tmp_path, capsys):
     out = capsys.readouterr().out
     assert "20 of 36 depth frames" in out and "0 dropped" in out
     assert load_demo(tmp_path / "back.npz").depths.shape[0] == 20
+    assert main(["export", "lerobot", str(tmp_path / "demo.npz"), "--out", str(tmp_path / "lr")]) == 0
+    assert main(["import", "lerobot", str(tmp_path / "lr"), "--out", str(tmp_path / "lr.npz")]) == 0
+    assert "36 of 36 depth frames" in capsys.readouterr().out
+    np.testing.assert_array_equal(load_demo(tmp_path / "lr.npz").actions, demo.actions)
+    assert main(["import", "lerobot", str(tmp_path / "lr"), "--out", str(tmp_path / "lr2.npz"), "--episode", "0",
+                 "--twist", "poses"]) == 0
+    assert "twists from the poses" in capsys.readouterr().out
+    np.testing.assert_allclose(load_demo(tmp_path / "lr2.npz").actions, demo.actions, atol=1e-4)
+    assert main(["import", "lerobot", str(tmp_path / "lr"), "--out", str(tmp_path / "x.npz"), "--episode", "3"]) == 2
+    assert "episode" in capsys.readouterr().err
+    assert main(["import", "folder", str(tmp_path / "lr"), "--out", str(tmp_path / "x.npz"), "--twist", "poses"]) == 2
+    assert "--twist" in capsys.readouterr().err and not (tmp_path / "x.npz").exists()
     assert main(["import", "folder", str(tmp_path / "nowhere"), "--out", str(tmp_path / "x.npz")]) == 2
     assert "arj: error: " in capsys.readouterr().err and not (tmp_path / "x.npz").exists()
 

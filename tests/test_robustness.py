@@ -116,10 +116,55 @@ def test_robustness_study_layout(tmp_path):
         assert m["scenes"] == 2 and {"pos_err_mm_mean", "yaw_err_deg_mean", "refused"} <= set(m)
     # the same live poses in every setting; the exact row is the plain pipeline (sub-mm on these scenes)
     assert exact["objects"]["mug"]["pos_err_mm_mean"] < 3.0
-    # a constant 5 mm hand-eye translation cancels between demo and live scenes (both maps shift alike);
-    # one re-drawn per scene does not
-    assert const["objects"]["mug"]["pos_err_mm_mean"] < exact["objects"]["mug"]["pos_err_mm_mean"] + 1.0
+    # a constant 5 mm hand-eye translation shifts demo and live maps alike: it cancels except for the pivot of the
+    # object's turn, |(I - R(yaw)) t| <= 2 sin(|yaw| / 2) x 5 mm per scene (docs/sensing.md, "What cancels");
+    # one re-drawn per scene does not cancel
+    from arj.experiments._alignrepeat import split_keys
+
+    yaws = np.asarray(sim.sample_live_poses(split_keys(cfg.seed, cfg.objects)["mug"], 2, "mug",
+                                            yaw_range_deg=cfg.yaw_range_deg))[:, 2]
+    pivot_mm = float(np.mean(2 * np.sin(np.abs(yaws) / 2) * 5.0))
+    assert const["objects"]["mug"]["pos_err_mm_mean"] < exact["objects"]["mug"]["pos_err_mm_mean"] + pivot_mm + 0.3
     assert per["objects"]["mug"]["pos_err_mm_mean"] > const["objects"]["mug"]["pos_err_mm_mean"] + 1.0
     assert "hand-eye 5 mm / 0 deg per scene" in res["table"]
     with pytest.raises(ValueError, match="pairs"):
         load_config(robustness.RobustnessConfig, None, ["hand_eye_mm=[1.0, 2.0]", "hand_eye_deg=[1.0]"])
+
+
+def test_live_fusion_and_levelling_reach_the_demo_and_the_live_maps(mug):
+    """``live.fusion = "robust"`` fuses the demo scan and each live scene's used frames with
+    ``fuse_heightmap_robust`` (the same map as fusing those frames directly), ``level_table`` levels the
+    believed poses (here off by a 2 mm / 1 deg hand-eye error) first; the guided walk refuses both."""
+    from arj.geometry import RobustFusionConfig, fuse_heightmap_robust, level_camera_poses
+    from arj.imitation.live import LiveConfig, align_and_repeat, explore_scan, record_demo
+    from arj.sim.scan import SCAN_MAX_DEPTH, scan
+
+    scene, live = mug
+    rob = dataclass_replace(live, fusion="robust", level_table=True)
+    assert rob.robust_fusion == RobustFusionConfig() and LiveConfig().robust_fusion is None and LiveConfig().level is None
+    with pytest.raises(ConfigError, match="fusion"):
+        LiveConfig(fusion="median")
+    robot = cal.SensingConfig(calibration=cal.CalibrationConfig(hand_eye_mm=2.0, hand_eye_deg=1.0))
+    box, intr = scene.info.gripper.gripper_box_array(), scene.info.intrinsics
+
+    def believed_levelled(frames, k, n=None):
+        n = frames.depth.shape[0] if n is None else n
+        d, T, _ = cal.sense_frames(robot, frames.depth[:n], frames.gray[:n], frames.T_world_cam[:n], intr, k)
+        return d, T, level_camera_poses(d, intr, T, gripper_box=box, max_depth=SCAN_MAX_DEPTH)
+
+    demo, _ = record_demo(scene, "reach", rob, sensing=robot)
+    depth, T_bel, T_lev = believed_levelled(scan(scene, scene.data0), cal.DEMO_SCENE)
+    tilt = [_angle_deg(R) for R in np.asarray(matmul(invert(T_bel), T_lev))[:, :3, :3]]
+    assert min(tilt) > 0.5                                           # levelling took out most of the 1 deg
+    np.testing.assert_allclose(demo.T_world_cam, np.asarray(T_lev), atol=1e-6)
+    direct = fuse_heightmap_robust(depth, intr, T_lev, demo.spec, gripper_box=box)
+    np.testing.assert_array_equal(demo.h_demo, np.asarray(direct.height))
+    data = sim.live_data(scene, jnp.asarray([[0.02, -0.01, 0.3]], jnp.float32))
+    hm, used, _ = explore_scan(scene, data, demo, cfg=rob, sensing=robot)
+    live_frames = scan(scene, jax.tree_util.tree_map(lambda x: x[0], data))
+    d, _, T = believed_levelled(live_frames, 0, int(used[0]))
+    want = fuse_heightmap_robust(d, intr, T, demo.spec, gripper_box=box, max_depth=SCAN_MAX_DEPTH)
+    np.testing.assert_allclose(np.asarray(hm.height[0]), np.asarray(want.height), atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(hm.count[0]), np.asarray(want.count))
+    with pytest.raises(ValueError, match="fusion"):
+        align_and_repeat(scene, demo, np.zeros((1, 3), np.float32), "reach", rob, explorer=lambda *a: None)

@@ -1,6 +1,14 @@
 """Shared pieces of the align-and-repeat studies (reach, oneshot): scene + demo per object, per-scene records,
 the Figure 5.2 style plots, and the matplotlib guard (figures are skipped, with one warning, when matplotlib is
-not installed: it is an optional extra, ``pip install arj[plot]``)."""
+not installed: it is an optional extra, ``pip install arj[plot]``).
+
+Clutter (docs/clutter.md): a study's ``distractors`` is one count or a list of counts (``distractors=[0, 2, 4,
+6]``: one row per object and count in one run). Each object gets ONE scene model with the largest count (and
+the copy of the target when ``clutter.target_copy``), ONE demo and ONE draw of live poses; each count's row
+places that many distractors (``arj.sim.clutter.sample_clutter``, key ``fold_in(object key, 1 + count)``) and
+parks the others. A row's key in the results is the object name when there is one count, else
+``"<name>+<count>"``; every row has the same keys as without clutter plus ``object``, ``distractors``,
+``search`` and ``peak_ratio_mean``."""
 from __future__ import annotations
 
 import sys
@@ -18,7 +26,8 @@ from arj.imitation.live import LiveConfig, LiveResult, align_and_repeat, record_
 from arj.progress import Progress
 
 __all__ = ["EXPLORERS", "pyplot_or_none", "run_object", "run_rows", "scene_records", "plot_alignment",
-           "write_outputs", "reach_measure", "task_measure"]
+           "write_outputs", "reach_measure", "task_measure", "prepare_object", "distractor_counts",
+           "check_distractors", "check_video_scenes", "row_label", "VIDEO_HELP", "VIDEO_SCENES_HELP"]
 
 EXPLORERS = ("scan", "guided")  # live.explorer: the scripted scan, or the renderer-guided walk
 _warned = False
@@ -62,69 +71,172 @@ def task_measure(r: LiveResult) -> dict:
             "align_yaw_err_deg_mean": float(np.mean(r.align_yaw_err_deg[acted])) if acted.any() else None}
 
 
-def run_object(object_name: str, task: str, n_scenes: int, key, cfg: LiveConfig, gripper: sim.GripperConfig,
-               yaw_range_deg, out_dir: Path | None, bar: Progress | None = None, guided=None, sensing=None
-               ) -> tuple[LiveResult, dict]:
-    """Build the scene, record the demo (saved as ``OUT/demo_<object>.npz``), draw the live poses and run
-    ``align_and_repeat`` on all of them in one batch. ``guided``: None (explore with the scripted scan) or the
-    study's ``GuidedConfig`` (train the renderer on the demo map, saved as ``OUT/renderer_<object>.npz``, and
-    explore with the guided walk). ``sensing``: an ``arj.sim.calibration.SensingConfig`` (sensor noise and
-calibration errors, in the demo and the live scenes; scripted scan only) or None. Returns ``(result, extra)``: ``extra["timing"]`` (JSON-ready, with the
-    renderer's training record under ``"renderer"`` when guided), ``extra["demo"]``, ``extra["scene"]``."""
+def distractor_counts(distractors) -> tuple:
+    """A study's ``distractors`` (an int or a tuple of ints) as a tuple of counts."""
+    return tuple(distractors) if isinstance(distractors, tuple) else (int(distractors),)
+
+
+def check_distractors(distractors, key: str = "distractors"):
+    """``ConfigError`` naming ``key`` unless ``distractors`` is a count or a non-empty list of distinct counts
+    (each 0..``arj.sim.clutter.MAX_DISTRACTORS``; ranges are checked by the config field)."""
+    from arj.config import ConfigError
+
+    counts = distractor_counts(distractors)
+    if not counts or len(set(counts)) != len(counts):
+        raise ConfigError(f"{key}: {list(counts)!r}: expected a count or a non-empty list of distinct counts "
+                          "(e.g. [0, 2, 4, 6])")
+
+
+VIDEO_HELP = ("write OUT/video_<object>.mp4 per row: the first video_scenes live scenes side by side (external "
+              "view, wrist depth, h_live) through exploration, move and replay")
+VIDEO_SCENES_HELP = "live scenes shown side by side in each video (1..scenes)"
+
+
+def check_video_scenes(video: bool, video_scenes: int, scenes: int):
+    """``ConfigError`` naming ``video_scenes`` when ``video`` is on and ``video_scenes`` is not in 1..``scenes``
+    (``video_scenes >= 1`` is also the field's range, checked by the config loader)."""
+    from arj.config import ConfigError
+
+    if video and not 1 <= int(video_scenes) <= int(scenes):
+        raise ConfigError(f"video_scenes: {video_scenes!r}: expected 1 to scenes={scenes} live scenes in each video")
+
+
+def row_label(name: str, count: int, counts: tuple) -> str:
+    """The results key of object ``name``'s row with ``count`` distractors: the name alone when the study runs
+    one count, else ``"<name>+<count>"``."""
+    return name if len(counts) == 1 else f"{name}+{count}"
+
+
+def prepare_object(object_name: str, task: str, cfg: LiveConfig, gripper: sim.GripperConfig, out_dir: Path | None,
+                   bar: Progress | None = None, guided=None, sensing=None, distractors: int = 0,
+                   target_copy: bool = False, scene=None) -> dict:
+    """Build the scene (with ``distractors`` clutter bodies and the copy of the target if ``target_copy``, all
+    parked; or use ``scene``, a model built so before: a study running one object several times passes it, so
+    its compiled programs are reused), record the demo (saved as ``OUT/demo_<object>.npz``) and, when
+    ``guided``, train the renderer. Returns ``{"scene", "demo", "check", "explorer", "renderer_info",
+    "demo_s", "walk"}`` (``walk``: None, or ``(renderer, arj.explore.ExploreConfig)`` of the guided walk, for
+    the videos of ``arj.experiments._video``)."""
     t0 = time.perf_counter()
-    scene = sim.make_scene(object_name, gripper=gripper)
+    if scene is None:
+        scene = sim.make_scene(object_name, gripper=gripper, distractors=distractors, target_copy=target_copy)
     demo, check = record_demo(scene, task, cfg, sensing=sensing)
     if out_dir is not None:
         save_demo(Path(out_dir) / f"demo_{sim.object_label(object_name)}.npz", demo)
-    explorer, renderer_info = None, None
+    explorer, renderer_info, walk = None, None, None
     if guided is not None:
-        from arj.experiments._guided import guided_explorer_for
+        # guided_explorer_for's two steps, keeping the renderer for the videos' re-run of the walk
+        from arj.experiments._guided import renderer_for_demo
+        from arj.explore import guided_explorer
 
         ckpt = None if out_dir is None else Path(out_dir) / f"renderer_{sim.object_label(object_name)}.npz"
         show = bar is not None and bar.enabled
-        explorer, renderer_info = guided_explorer_for(demo, guided, ckpt, progress=show)
+        t_r = time.perf_counter()
+        renderer, renderer_info, _ = renderer_for_demo(np.asarray(demo.h_demo), np.asarray(demo.seen), guided, ckpt,
+                                                       show)
+        renderer_info = dict(renderer_info, renderer_s=time.perf_counter() - t_r)
+        explorer = guided_explorer(renderer, guided.explore)
+        walk = (renderer, guided.explore)
+    return {"scene": scene, "demo": demo, "check": check, "explorer": explorer, "renderer_info": renderer_info,
+            "demo_s": time.perf_counter() - t0, "walk": walk}
+
+
+def _live_row(prep: dict, task: str, poses, cfg: LiveConfig, sensing, distractor_poses) -> tuple[LiveResult, dict]:
     t1 = time.perf_counter()
-    poses = sim.sample_live_poses(key, n_scenes, object_name, yaw_range_deg=yaw_range_deg)
-    result = align_and_repeat(scene, demo, poses, task, cfg, explorer=explorer, sensing=sensing)
+    result = align_and_repeat(prep["scene"], prep["demo"], poses, task, cfg, explorer=prep["explorer"],
+                              sensing=sensing, distractor_poses=distractor_poses)
     t2 = time.perf_counter()
+    demo = prep["demo"]
+    timing = {"demo_s": prep["demo_s"], "live_s": t2 - t1, "align_ms_per_scene": result.align_ms_per_scene,
+              "demo_check": prep["check"]._asdict(), "v_demo": int(demo.v_demo),
+              "actions": int(demo.actions.shape[0])}
+    if prep["renderer_info"] is not None:
+        timing["renderer"] = prep["renderer_info"]
+    return result, {"timing": timing, "demo": demo, "scene": prep["scene"]}
+
+
+def run_object(object_name: str, task: str, n_scenes: int, key, cfg: LiveConfig, gripper: sim.GripperConfig,
+               yaw_range_deg, out_dir: Path | None, bar: Progress | None = None, guided=None, sensing=None,
+               scene=None) -> tuple[LiveResult, dict]:
+    """``prepare_object`` (no clutter), then the live poses drawn from ``key`` and ``align_and_repeat`` on all of
+    them in one batch. ``guided``: None (explore with the scripted scan) or the study's ``GuidedConfig`` (train
+    the renderer on the demo map, saved as ``OUT/renderer_<object>.npz``, and explore with the guided walk).
+    ``sensing``: an ``arj.sim.calibration.SensingConfig`` (sensor noise and calibration errors, in the demo and
+    the live scenes; scripted scan only) or None. ``scene``: as ``prepare_object``. Returns ``(result,
+    extra)``: ``extra["timing"]`` (JSON-ready, with the renderer's training record under ``"renderer"`` when
+    guided), ``extra["demo"]``, ``extra["scene"]``."""
+    prep = prepare_object(object_name, task, cfg, gripper, out_dir, bar, guided, sensing, scene=scene)
+    poses = sim.sample_live_poses(key, n_scenes, object_name, yaw_range_deg=yaw_range_deg)
+    out = _live_row(prep, task, poses, cfg, sensing, None)
     if bar is not None:
         bar.update(1, postfix=object_name)
-    timing = {"demo_s": t1 - t0, "live_s": t2 - t1, "align_ms_per_scene": result.align_ms_per_scene,
-              "demo_check": check._asdict(), "v_demo": int(demo.v_demo), "actions": int(demo.actions.shape[0])}
-    if renderer_info is not None:
-        timing["renderer"] = renderer_info
-    return result, {"timing": timing, "demo": demo, "scene": scene}
+    return out
 
 
 def run_rows(config, names, task_of, desc: str, out: Path | None, progress: bool, measure, baselines) -> dict:
-    """The loop both align-and-repeat studies share: for each object or task name, ``run_object`` on the
-    study's scenes (keys by name, ``split_keys``), then one JSON-ready row: the study's own numbers
-    ``measure(result) -> dict``, the fields both studies report (refused, scenes, frames used, alignment time,
-    timing, explorer, per-scene records), the Figure 5.2 plot when ``config.figures``, and, when
-    ``config.baselines``, ``row["baselines"] = baselines(scene, demo, poses, live_cfg)`` -- the baselines on the
-    same live poses, demo and checks as the "Ours" row. ``config`` is a reach or oneshot study config;
-    ``task_of(name)`` the task run on that name. Returns ``{name: row}`` in the order of ``names``."""
+    """The loop both align-and-repeat studies share: for each object or task name, one scene model and demo
+    (``prepare_object``) and one draw of live poses (keys by name, ``split_keys``); then for each count of
+    ``config.distractors`` the live phase with that many distractors placed (see the module docstring) and
+    one JSON-ready row: the study's own numbers ``measure(result) -> dict``, the fields both studies report
+    (refused, scenes, frames used, alignment time, timing, explorer, per-scene records, and the clutter fields
+    ``object``, ``distractors``, ``search``, ``peak_ratio_mean``), the Figure 5.2 plot when ``config.figures``,
+    and, when ``config.baselines``, for the rows without clutter (0 distractors, no copy of the target),
+    ``row["baselines"] = baselines(scene, demo, poses, live_cfg)`` -- the baselines on the same live poses,
+    demo and checks as the "Ours" row (they render their own, uncluttered, views). ``config`` is a reach or
+    oneshot study config; ``task_of(name)`` the task run on that name. With ``config.video`` (and ``out``),
+    each row also gets an MP4 of its first ``config.video_scenes`` live scenes, ``OUT/video_<tag>.mp4``
+    (``arj.experiments._video.write_live_video``, tag as the alignment plot's), recorded in ``row["video"]``.
+    Returns ``{row label: row}`` (labels: ``row_label``) in the order of ``names``, then counts."""
     keys = split_keys(config.seed, names)
     live = config.live
     guided = config.guided if config.explorer == "guided" else None
+    counts = distractor_counts(config.distractors)
+    clutter = config.clutter
+    if config.baselines and progress and (clutter.target_copy or 0 not in counts):
+        print("arj: the baselines run on the rows without clutter only (distractors 0, no target copy): none here",
+              file=sys.stderr)
     rows = {}
-    with Progress(total=len(names), desc=desc, enabled=progress) as bar:
+    with Progress(total=len(names) * len(counts), desc=desc, enabled=progress) as bar:
         for name in names:
-            r, extra = run_object(name, task_of(name), config.scenes, keys[name], live, config.gripper,
-                                  config.yaw_range_deg, out, bar, guided)
-            rows[name] = {**measure(r), "refused": int(r.refused.sum()), "scenes": int(r.poses.shape[0]),
-                          "frames_used_mean": float(np.mean(r.frames_used)),
-                          "align_ms_per_scene": r.align_ms_per_scene, **extra["timing"],
-                          "explorer": config.explorer, "per_scene": scene_records(r)}
-            if out is not None and config.figures:
-                plot_alignment(out / f"alignment_{sim.object_label(name)}.png", name, extra["demo"], r, 0)
-            if config.baselines:
-                rows[name]["baselines"] = baselines(extra["scene"], extra["demo"], r.poses, live)
+            task = task_of(name)
+            prep = prepare_object(name, task, live, config.gripper, out, bar, guided, None, max(counts),
+                                  clutter.target_copy)
+            scene = prep["scene"]
+            poses = sim.sample_live_poses(keys[name], config.scenes, name, yaw_range_deg=config.yaw_range_deg)
+            for n in counts:
+                clean = n == 0 and not clutter.target_copy
+                dp = None
+                if scene.info.distractors and not clean:
+                    dp = sim.sample_clutter(jax.random.fold_in(keys[name], 1 + n), scene, poses, n,
+                                            copy=clutter.target_copy, clearance=clutter.clearance,
+                                            touching=clutter.touching, tries=clutter.tries)
+                r, extra = _live_row(prep, task, poses, live, None, dp)
+                bar.update(1, postfix=row_label(name, n, counts))
+                label = row_label(name, n, counts)
+                placed = np.zeros(len(poses), int) if dp is None else np.asarray(~sim.is_parked(dp)).sum(1)
+                rows[label] = {**measure(r), "refused": int(r.refused.sum()), "scenes": int(r.poses.shape[0]),
+                               "frames_used_mean": float(np.mean(r.frames_used)),
+                               "align_ms_per_scene": r.align_ms_per_scene, **extra["timing"],
+                               "explorer": config.explorer, "object": name, "distractors": int(n),
+                               "target_copy": bool(clutter.target_copy), "search": r.search,
+                               "peak_ratio_mean": float(np.mean(r.peak_ratio)),
+                               "per_scene": scene_records(r, placed)}
+                tag = sim.object_label(name) + ("" if len(counts) == 1 else f"_{n}d")
+                if out is not None and config.figures:
+                    plot_alignment(out / f"alignment_{tag}.png", label, extra["demo"], r, 0)
+                if out is not None and config.video:
+                    from arj.experiments._video import video_scene_indices, write_live_video
+
+                    rows[label]["video"] = write_live_video(
+                        out / f"video_{tag}.mp4", scene, extra["demo"], r, task, live,
+                        video_scene_indices(config.video_scenes, config.scenes), distractor_poses=dp,
+                        walk=prep["walk"], progress=progress, desc=f"video {label}")
+                if config.baselines and clean:
+                    rows[label]["baselines"] = baselines(scene, extra["demo"], r.poses, live)
     return rows
 
 
-def scene_records(r: LiveResult) -> list[dict]:
-    """One JSON-ready dict per live scene."""
+def scene_records(r: LiveResult, placed=None) -> list[dict]:
+    """One JSON-ready dict per live scene (``placed``: int[K] distractors on the table per scene, or None)."""
     out = []
     for k in range(r.poses.shape[0]):
         x, y, yaw = (float(v) for v in r.poses[k])
@@ -133,7 +245,9 @@ def scene_records(r: LiveResult) -> list[dict]:
                     "yaw_err_deg": float(r.yaw_err_deg[k]), "align_pos_err_mm": float(r.align_pos_err_mm[k]),
                     "align_yaw_err_deg": float(r.align_yaw_err_deg[k]), "frames_used": int(r.frames_used[k]),
                     "v_live": int(r.v_live[k]), "confidence": float(r.confidence[k]), "score": float(r.score[k]),
-                    "dyaw_deg": float(r.dyaw_deg[k]), "looked_again": bool(r.looked_again[k])})
+                    "dyaw_deg": float(r.dyaw_deg[k]), "looked_again": bool(r.looked_again[k]),
+                    "peak_ratio": float(r.peak_ratio[k]),
+                    "distractors_placed": 0 if placed is None else int(placed[k])})
     return out
 
 

@@ -12,10 +12,16 @@ each demo map; ``scan``: the scripted scan). Success criteria, on the simulator 
 
 A scene whose alignment is refused (low confidence, object at the map border) counts as ``refused``, neither
 success nor failure. ``results.json`` holds per task ``successes``, ``failures``, ``refused``, ``scenes``, the
-per-scene records and timings; ``table_5_2.txt`` the table; ``alignment_<task>.png`` Figures 5.2 / 5.6.
+per-scene records and timings; ``table_5_2.txt`` the table; ``alignment_<task>.png`` Figures 5.2 / 5.6. With
+``video = true`` also ``video_<task>.mp4``, the first ``video_scenes`` live scenes side by side through
+exploration, move and replay (``arj.experiments._video``; its record in the task's ``video``).
+
+Clutter (``distractors``, ``clutter``; docs/clutter.md): ``distractors=4`` puts 4 distractors on every live
+table (visual only: the gripper passes through them); ``distractors=[0, 2, 4, 6]`` runs one row per task and
+count in one run, keyed ``"<task>+<count>"``.
 
 Baselines (``config.baselines``, default C2F (2,500 samples) and C2F* (5,000); ``arj.baselines.c2f``) run on
-the same live poses, demo and success checks; their metrics (same keys) go to
+the rows without clutter, on the same live poses, demo and success checks; their metrics (same keys) go to
 ``results["tasks"][task]["baselines"][row]``, their weights to ``c2f_<task>.npz``.
 """
 from __future__ import annotations
@@ -28,9 +34,13 @@ from arj.baselines.c2f import C2FSettings
 from arj.baselines.study import ONESHOT_ROWS, oneshot_rows
 from arj.config import field, to_dict
 from arj.experiments._main import prepare_out_dir
-from arj.experiments._alignrepeat import EXPLORERS, run_rows, task_measure, write_outputs
+from arj.experiments._alignrepeat import (EXPLORERS, VIDEO_HELP, VIDEO_SCENES_HELP, check_distractors,
+                                         check_video_scenes, run_rows, task_measure, write_outputs)
 from arj.experiments._guided import GuidedConfig
 from arj.imitation.live import LiveConfig
+
+DISTRACTORS_HELP = ("distractors on every live table (arj.sim.clutter; 0: the thesis' table), or a list of counts "
+                    "for one row each: [0, 2, 4, 6]")
 
 __all__ = ["OneshotConfig", "run", "THESIS_OURS", "THESIS_BASELINES", "ROW_LABELS", "format_table"]
 
@@ -53,9 +63,17 @@ class OneshotConfig:
     live: LiveConfig = LiveConfig()
     gripper: sim.GripperConfig = sim.GripperConfig()
     figures: bool = True
+    video: bool = field(False, help=VIDEO_HELP)
+    video_scenes: int = field(3, ge=1, help=VIDEO_SCENES_HELP)
+    distractors: int | tuple[int, ...] = field(0, ge=0, le=sim.clutter.MAX_DISTRACTORS, help=DISTRACTORS_HELP)
+    clutter: sim.ClutterConfig = sim.ClutterConfig()
     baselines: tuple[str, ...] = field(ONESHOT_ROWS, choices=ONESHOT_ROWS)
     c2f: C2FSettings = dataclasses.field(default_factory=C2FSettings)
     guided: GuidedConfig = GuidedConfig()
+
+    def __post_init__(self):
+        check_distractors(self.distractors)
+        check_video_scenes(self.video, self.video_scenes, self.scenes)
 
 
 def format_table(per_task: dict) -> str:

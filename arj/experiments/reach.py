@@ -11,10 +11,16 @@ std over the scenes that were not refused.
 
 ``run(config, out_dir)`` writes ``results.json`` (per object ``pos_err_mm_mean``, ``pos_err_mm_std``,
 ``yaw_err_deg_mean``, ``yaw_err_deg_std``, ``refused``, ``scenes``, the per-scene records and timings), the
-demos (``demo_<object>.npz``), ``table_5_1.txt`` and per object ``alignment_<object>.png`` (Figure 5.2).
+demos (``demo_<object>.npz``), ``table_5_1.txt`` and per object ``alignment_<object>.png`` (Figure 5.2). With
+``video = true`` also ``video_<object>.mp4``, the first ``video_scenes`` live scenes side by side through
+exploration, move and replay (``arj.experiments._video``; its record in the object's ``video``).
+
+Clutter (``distractors``, ``clutter``; docs/clutter.md): ``distractors=4`` puts 4 distractors on every live
+table (placed per scene by ``arj.sim.clutter.sample_clutter``, the object found by the map search);
+``distractors=[0, 2, 4, 6]`` runs one row per object and count in one run, keyed ``"<object>+<count>"``.
 
 Baselines (``config.baselines``, default all of BC-1, BC-50, BC-100 and C2F; ``arj.baselines``) run on the
-same live poses, demo and error measure; their metrics (same keys) go to
+rows without clutter, on the same live poses, demo and error measure; their metrics (same keys) go to
 ``results["objects"][name]["baselines"][row]``, their weights to ``bc_<object>.npz`` / ``c2f_<object>.npz``.
 """
 from __future__ import annotations
@@ -29,8 +35,12 @@ from arj.baselines.study import REACH_ROWS, reach_rows
 from arj.config import field, to_dict
 from arj.experiments._guided import GuidedConfig
 from arj.experiments._main import prepare_out_dir
-from arj.experiments._alignrepeat import EXPLORERS, reach_measure, run_rows, write_outputs
+from arj.experiments._alignrepeat import (EXPLORERS, VIDEO_HELP, VIDEO_SCENES_HELP, check_distractors,
+                                         check_video_scenes, reach_measure, run_rows, write_outputs)
 from arj.imitation.live import LiveConfig
+
+DISTRACTORS_HELP = ("distractors on every live table (arj.sim.clutter; 0: the thesis' table), or a list of counts "
+                    "for one row each: [0, 2, 4, 6]")
 
 __all__ = ["ReachConfig", "DemoConfig", "run", "THESIS_OURS", "THESIS_BASELINES", "ROW_LABELS", "format_table"]
 
@@ -65,6 +75,10 @@ class ReachConfig:
     live: LiveConfig = LiveConfig()
     gripper: sim.GripperConfig = sim.GripperConfig()
     figures: bool = True
+    video: bool = field(False, help=VIDEO_HELP)
+    video_scenes: int = field(3, ge=1, help=VIDEO_SCENES_HELP)
+    distractors: int | tuple[int, ...] = field(0, ge=0, le=sim.clutter.MAX_DISTRACTORS, help=DISTRACTORS_HELP)
+    clutter: sim.ClutterConfig = sim.ClutterConfig()
     baselines: tuple[str, ...] = field(REACH_ROWS, choices=REACH_ROWS)
     bc: BCSettings = dataclasses.field(default_factory=BCSettings)
     c2f: C2FSettings = dataclasses.field(default_factory=C2FSettings)
@@ -72,6 +86,8 @@ class ReachConfig:
 
     def __post_init__(self):   # built-in names or mesh files (checked: readable, sane, fits the workspace)
         sim.check_object_names(self.objects, sim.REACH_OBJECTS, yaw_range_deg=self.yaw_range_deg)
+        check_distractors(self.distractors)
+        check_video_scenes(self.video, self.video_scenes, self.scenes)
 
 
 def _cell(v, prec=1):

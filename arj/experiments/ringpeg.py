@@ -26,6 +26,13 @@ Seeds (``seeds``, default 1): the data sets are rendered once (``seed``) and eve
 headline number per seed with its mean and 95 % t interval, and ``claims`` / ``claims_table`` the verdict on
 each claim of Chapter 4 (``arj.experiments._ringpeg_claims``: reproduced / not reproduced / inconclusive).
 
+Resuming: with an output folder, each finished training seed (every method) is saved at once as
+``seeds/seed_K.json`` (config, device, label digest, train / predict seconds, loss curves) and
+``seeds/seed_K.npz`` (its predictions, float64). ``arj run ringpeg --out DIR --resume`` (``run(...,
+resume=True)``) continues an interrupted run in DIR: same config except ``seeds`` / ``figures``
+(``check_resume``), same device kind; the seeds found are loaded, the rest trained, and the results equal an
+uninterrupted run's.
+
 ``python -m arj.experiments.ringpeg [--config FILE] [--out DIR] [key=value ...]`` or ``arj run ringpeg``.
 The default config is small (CPU, minutes); ``configs/ringpeg_thesis.toml`` is the thesis' size (GPU).
 """
@@ -56,7 +63,7 @@ __all__ = ["DataConfig", "NetConfig", "TrainConfig", "DeepEnsembleConfig", "McDr
            "RingpegConfig", "METHODS", "SETS", "OOD_SETS", "OUTPUTS", "Datasets", "make_datasets", "label_scale",
            "method_for", "net_for", "hyper_for", "settings_for", "train_key", "predict_key", "compile_train",
            "train_method", "predict_images", "evaluate",
-           "run", "main"]
+           "check_resume", "run", "main"]
 
 METHODS = ("deep_ensemble", "mc_dropout", "mimo")
 LABELS = {"deep_ensemble": "DE", "mc_dropout": "MC-dropout", "mimo": "MIMO"}
@@ -475,17 +482,150 @@ def _report_units(a):
     return np.asarray(a, np.float64) * np.array([100.0, 100.0, 180.0 / math.pi])
 
 
-def run(config: RingpegConfig | None = None, out_dir=None, progress: bool = True) -> dict:
+SEED_FORMAT = 1                  # version of the seeds/seed_K.{json,npz} files
+_NOT_PER_SEED = ("seeds", "figures")   # config keys a finished seed does not depend on
+
+
+def _seed_config(config: RingpegConfig) -> dict:
+    """The config a training seed's results depend on: all of it except ``seeds`` and ``figures``."""
+    d = cfglib.to_dict(config)
+    return {k: v for k, v in d.items() if k not in _NOT_PER_SEED}
+
+
+def _device_name() -> str:
+    dev = jax.devices()[0]
+    return f"{jax.default_backend()}:{dev.device_kind}"
+
+
+def _labels_digest(labels_rep: dict) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    for s in SETS:
+        h.update(np.ascontiguousarray(labels_rep[s], np.float64).tobytes())
+    return h.hexdigest()
+
+
+def _diff_keys(a, b, prefix="") -> list[str]:
+    """Dotted keys where the nested dicts ``a`` and ``b`` differ."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            out += _diff_keys(a.get(k), b.get(k), f"{prefix}{k}.")
+        return out
+    return [] if a == b else [prefix.rstrip(".")]
+
+
+def _save_seed(out: Path, k: int, record: dict, preds: dict) -> None:
+    """Seed ``k``'s predictions (``seeds/seed_K.npz``, float64, no pickles) and record (``seeds/seed_K.json``,
+    written last: a seed counts as done once its JSON exists). Both atomic."""
+    import io as _io
+
+    from arj.io import atomic_write_bytes
+
+    buf = _io.BytesIO()
+    np.savez(buf, **{f"{name}__{s}__{w}": np.asarray(p[i], np.float64)
+                     for name, ps in preds.items() for s, p in ps.items() for i, w in enumerate(("mean", "std"))})
+    atomic_write_bytes(out / "seeds" / f"seed_{k}.npz", buf.getvalue())
+    atomic_write_json(out / "seeds" / f"seed_{k}.json", record)
+
+
+def _load_seeds(out: Path, config: RingpegConfig, labels_digest: str) -> dict:
+    """``{k: (record, preds)}`` of the seeds already finished in ``out/seeds`` (k < ``config.seeds``); refuses
+    (``arj.io.OutDirError``) a seed file of another config, device, data or format."""
+    import json
+
+    from arj.io import OutDirError
+
+    done = {}
+    want, dev = _seed_config(config), _device_name()
+    for k in range(config.seeds):
+        jpath, npath = out / "seeds" / f"seed_{k}.json", out / "seeds" / f"seed_{k}.npz"
+        if not jpath.is_file():
+            continue
+        try:
+            rec = json.loads(jpath.read_text(encoding="utf-8"))
+        except (ValueError, UnicodeDecodeError) as e:
+            raise OutDirError(f"{jpath}: not valid JSON ({e})") from e
+        if not isinstance(rec, dict) or rec.get("format") != SEED_FORMAT or rec.get("seed_index") != k:
+            raise OutDirError(f"{jpath}: not a ring-on-peg seed file (format {SEED_FORMAT}, seed_index {k})")
+        diff = _diff_keys(rec.get("config"), want)
+        if diff:
+            raise OutDirError(f"{jpath}: trained with another config ({', '.join(diff[:6])} differ); resume only "
+                              "with the config it was trained with")
+        if rec.get("device") != dev:
+            raise OutDirError(f"{jpath}: trained on {rec.get('device')}, this run is on {dev}; resume on the same "
+                              "device kind")
+        if rec.get("labels_sha256") != labels_digest:
+            raise OutDirError(f"{jpath}: its data sets' labels differ from the ones rendered now")
+        try:
+            with np.load(npath, allow_pickle=False) as z:
+                arrays = {n: np.asarray(z[n], np.float64) for n in z.files}
+        except (OSError, ValueError) as e:
+            raise OutDirError(f"{npath}: unreadable ({e})") from e
+        preds = {}
+        for name in config.methods:
+            preds[name] = {}
+            for s in SETS:
+                try:
+                    preds[name][s] = (arrays[f"{name}__{s}__mean"], arrays[f"{name}__{s}__std"])
+                except KeyError as e:
+                    raise OutDirError(f"{npath}: missing {e.args[0]}") from e
+        done[k] = (rec, preds)
+    return done
+
+
+def check_resume(config: RingpegConfig, out_dir) -> Path:
+    """The folder ``out_dir`` of an interrupted run, checked for ``resume``: it exists, holds no
+    ``results.json`` (a finished run is never overwritten) and its ``config.toml`` equals ``config`` except
+    ``seeds`` and ``figures`` (so a run may be resumed with more seeds). ``arj.io.OutDirError`` otherwise."""
+    from arj.io import OutDirError
+
+    out = Path(out_dir)
+    if not out.is_dir():
+        raise OutDirError(f"--resume {out}: no such folder")
+    if (out / "results.json").exists():
+        raise OutDirError(f"--resume {out}: holds results.json, the run is finished (copy its config.toml and seeds/ "
+                          "into a new folder to add seeds)")
+    if not (out / "config.toml").is_file():
+        raise OutDirError(f"--resume {out}: no config.toml, not a ring-on-peg run folder")
+    try:
+        old = cfglib.load_config(RingpegConfig, out / "config.toml")
+    except (cfglib.ConfigError, ValueError) as e:
+        raise OutDirError(f"--resume {out}: its config.toml does not load ({e})") from e
+    diff = _diff_keys(_seed_config(old), _seed_config(config))
+    if diff:
+        raise OutDirError(f"--resume {out}: its config.toml differs from this run's in {', '.join(diff[:6])}; resume "
+                          "with the same config (only seeds and figures may change)")
+    return out
+
+
+def run(config: RingpegConfig | None = None, out_dir=None, progress: bool = True, resume: bool = False) -> dict:
     """Run the study (see the module docstring); returns the results dict and, with ``out_dir``, writes
-    ``results.json``, ``config.toml`` and the figures there."""
+    ``results.json``, ``config.toml`` and the figures there, and each training seed's predictions and timing as
+    soon as it is done (``seeds/seed_K.json`` + ``.npz``). ``resume``: continue the interrupted run in
+    ``out_dir`` (``check_resume``): seeds found there are loaded, not trained again (their train / predict
+    times are the earlier run's; ``timing.resumed_seeds`` lists them), and the results equal an uninterrupted
+    run's."""
     config = config if config is not None else RingpegConfig()
     if not isinstance(config, RingpegConfig):
         raise ValueError(f"config: expected RingpegConfig, got {type(config).__name__}")
+    from arj.io import OutDirError
+
+    if resume and out_dir is None:
+        raise ValueError("resume: needs out_dir, the folder of the interrupted run")
+    if resume:
+        check_resume(config, out_dir)
+    elif out_dir is not None and any(Path(out_dir, "seeds").glob("seed_*.json")):
+        raise OutDirError(f"{out_dir} holds seeds/ of an interrupted run: resume it (arj run ... --resume) or choose "
+                          "a new folder")
+    out = prepare_out_dir(config, out_dir)       # refuses a folder holding results.json before any work
     t_start = time.perf_counter()
     data = make_datasets(config, progress)
     scale = label_scale(config)
     y_std = data.labels["train"] / scale
     labels_rep = {s: _report_units(data.labels[s]) for s in SETS}
+    digest = _labels_digest(labels_rep)
     results = {"study": "ringpeg", "config": cfglib.to_dict(config),
                "data": {"image_shape": list(data.images["train"].shape[1:]),
                         "sizes": {k: int(v.shape[0]) for k, v in data.images.items()},
@@ -493,45 +633,64 @@ def run(config: RingpegConfig | None = None, out_dir=None, progress: bool = True
                         "report_units": list(UNITS), "sphere_radius_m": data.scenes.sphere_radius,
                         "smor_objects": [dataclasses.asdict(x) for x in data.scenes.distract.info.distractors[1:]],
                         "label_convention": "label = (x_peg - x_tcp, y_peg - y_tcp, yaw_peg - yaw_tcp), world frame"},
-               "params_per_network": {}, "timing": {"render_s": data.render_s, "compile_s": {}, "train_s": {},
-                                                   "predict_s": {}},
+               "params_per_network": {name: params_per_network(config, name) for name in config.methods},
+               "timing": {"render_s": data.render_s, "compile_s": {}, "train_s": {}, "predict_s": {}},
                "final_train_loss": {}, "metrics": {}, "predictions": {}}
-    preds_all, seed_metrics = {}, {}
-    results["timing"]["train_s_per_seed"] = {}
-    for name in config.methods:
-        _progress(f"training {LABELS[name]}", progress)
-        fn_train, tdata, hyper, c_s = compile_train(config, name, data.images["train"], y_std)
-        results["params_per_network"][name] = params_per_network(config, name)
-        results["timing"]["compile_s"][name] = c_s
-        method, net = method_for(config, name), net_for(config, name)
-        fn = _predictor(method, net)
-        seed_metrics[name], train_s, predict_s = [], [], 0.0
-        for k in range(config.seeds):   # the seeds one after the other through one compiled program
-            if config.seeds > 1:
-                _progress(f"training {LABELS[name]}, seed {k + 1} of {config.seeds}", progress)
+    done = _load_seeds(out, config, digest) if resume else {}
+    if done:
+        _progress(f"resuming: seeds {sorted(done)} done", progress)
+    x_train = jnp.asarray(data.images["train"], jnp.float32)    # one device copy shared by the methods
+    compiled = {}                                                 # name: (train fn, data, hyper, predictor)
+    per_seed = {}                                                 # k: (record, preds)
+    for k in range(config.seeds):   # seed by seed (every method), each through its one compiled program
+        if k in done:
+            per_seed[k] = done[k]
+            continue
+        rec = {"format": SEED_FORMAT, "seed_index": k, "config": _seed_config(config), "device": _device_name(),
+               "labels_sha256": digest, "train_s": {}, "predict_s": {}, "loss": {}}
+        preds_k = {}
+        for name in config.methods:
+            if name not in compiled:
+                _progress(f"compiling {LABELS[name]}", progress)
+                fn_train, tdata, hyper, c_s = compile_train(config, name, x_train, y_std)
+                results["timing"]["compile_s"][name] = c_s
+                compiled[name] = (fn_train, tdata, hyper, _predictor(method_for(config, name), net_for(config, name)))
+            fn_train, tdata, hyper, fn = compiled[name]
+            _progress(f"training {LABELS[name]}" + (f", seed {k + 1} of {config.seeds}" if config.seeds > 1 else ""),
+                      progress)
             t0 = time.perf_counter()
             params, met = jax.block_until_ready(fn_train(train_key(config, name, k), tdata, hyper))
-            train_s.append(time.perf_counter() - t0)
-            loss = np.asarray(met["loss"])
+            rec["train_s"][name] = time.perf_counter() - t0
+            loss = np.asarray(met["loss"], np.float64)
+            rec["loss"][name] = loss.tolist()            # per epoch ([members, epochs] for DE)
             t0 = time.perf_counter()
             preds = {}
             for s in SETS:
                 mean, std = predict_images(config, name, params, data.images[s], key=predict_key(config, k),
                                            predict_fn=fn)
                 preds[s] = (_report_units(mean * scale), _report_units(std * scale))
-            predict_s += time.perf_counter() - t0
-            seed_metrics[name].append(evaluate(preds, labels_rep))
-            if k == 0:   # seed 0: the single-seed study's metrics, predictions and figures
-                results["final_train_loss"][name] = float(np.mean(loss[..., -1]))
-                preds_all[name] = preds
-                results["metrics"][name] = seed_metrics[name][0]
-                results.setdefault("recalibration", {})[name] = recalibrate(preds, labels_rep)
-                results["predictions"][name] = {s: {"mean": p[0].round(5).tolist(), "std": p[1].round(5).tolist()}
-                                                for s, p in preds.items()}
+            rec["predict_s"][name] = time.perf_counter() - t0
+            preds_k[name] = preds
             del params
-        results["timing"]["train_s"][name] = float(sum(train_s))
-        results["timing"]["train_s_per_seed"][name] = train_s
-        results["timing"]["predict_s"][name] = predict_s
+        if out is not None:
+            _save_seed(out, k, rec, preds_k)
+        per_seed[k] = (rec, preds_k)
+    seed_metrics = {name: [evaluate(per_seed[k][1][name], labels_rep) for k in range(config.seeds)]
+                    for name in config.methods}
+    preds_all = per_seed[0][1]    # seed 0: the single-seed study's metrics, predictions and figures
+    rec0 = per_seed[0][0]
+    t = results["timing"]
+    t["train_s_per_seed"] = {n: [per_seed[k][0]["train_s"][n] for k in range(config.seeds)] for n in config.methods}
+    t["train_s"] = {n: float(sum(v)) for n, v in t["train_s_per_seed"].items()}
+    t["predict_s"] = {n: float(sum(per_seed[k][0]["predict_s"][n] for k in range(config.seeds)))
+                      for n in config.methods}
+    t["resumed_seeds"] = sorted(done)
+    for name in config.methods:
+        results["final_train_loss"][name] = float(np.mean(np.asarray(rec0["loss"][name])[..., -1]))
+        results["metrics"][name] = seed_metrics[name][0]
+        results.setdefault("recalibration", {})[name] = recalibrate(preds_all[name], labels_rep)
+        results["predictions"][name] = {s: {"mean": p[0].round(5).tolist(), "std": p[1].round(5).tolist()}
+                                        for s, p in preds_all[name].items()}
     results["labels"] = {s: labels_rep[s].round(5).tolist() for s in SETS}
     results["z"] = {s: data.z[s].round(5).tolist() for s in SETS}
     results["summary"] = _headline(results["metrics"])
@@ -539,8 +698,7 @@ def run(config: RingpegConfig | None = None, out_dir=None, progress: bool = True
     results["summary_over_seeds"] = _over_seeds(seed_metrics)
     results["claims"] = claim_rows(seed_metrics)
     results["claims_table"] = format_claims(results["claims"])
-    if out_dir is not None:
-        out = prepare_out_dir(config, out_dir)
+    if out is not None:
         results["figures"] = []
         if config.figures:
             from arj.experiments._alignrepeat import pyplot_or_none
@@ -549,8 +707,8 @@ def run(config: RingpegConfig | None = None, out_dir=None, progress: bool = True
                 _progress("drawing figures", progress)
                 results["figures"] = _figures(plt, config, data, preds_all, labels_rep, results["metrics"], out)
     results["timing"]["total_s"] = time.perf_counter() - t_start
-    if out_dir is not None:
-        atomic_write_json(Path(out_dir) / "results.json", results)
+    if out is not None:
+        atomic_write_json(out / "results.json", results)
     _progress(f"done in {results['timing']['total_s']:.1f} s\n", progress)
     return results
 

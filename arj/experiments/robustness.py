@@ -5,7 +5,11 @@ calibration").
 
 Every setting is one ``arj.sim.calibration.SensingConfig``: the demo is recorded and the live scenes are
 explored (scripted scan), fused and aligned through it -- the simulator renders with the true camera, the robot
-fuses what the sensor returns at the poses and intrinsics it believes. Settings, one error source at a time
+fuses what the sensor returns at the poses and intrinsics it believes, by default with the noise-robust rules
+(``live.fusion = "robust"``: the median over frames of per-frame cell means; ``live.level_table``: each frame's
+believed pose levelled on the table it sees; ``live.border_open = 1``); ``live.fusion = "max"``,
+``live.level_table = false``, ``live.border_open = 0`` is the exact-depth pipeline of ``reach`` / ``oneshot``.
+Settings, one error source at a time
 from the exact baseline (``settings()``):
 
 * ``exact``: no noise, no error (the ``reach`` / ``oneshot`` pipeline with ``explorer = "scan"``);
@@ -29,7 +33,6 @@ import time
 from pathlib import Path
 from typing import NamedTuple
 
-import jax
 import numpy as np
 
 from arj import sim
@@ -37,7 +40,7 @@ from arj.config import field, to_dict
 from arj.experiments._alignrepeat import pyplot_or_none, reach_measure, run_object, split_keys, task_measure, \
     write_outputs
 from arj.experiments._main import prepare_out_dir
-from arj.imitation.live import LiveConfig
+from arj.imitation.live import LiveConfig, clear_exploration_programs
 from arj.progress import Progress
 from arj.sim.calibration import CalibrationConfig, SensingConfig
 from arj.sim.sensor import D435Config
@@ -66,7 +69,9 @@ class RobustnessConfig:
     target: bool = field(True, help="also run nominal D435 noise with a constant 2 mm / 1 deg hand-eye error")
     sensing_seed: int = field(0, ge=0, help="seed of the robot's errors and the sensor noise")
     d435: D435Config = D435Config()
-    live: LiveConfig = LiveConfig(border_open=1)   # specks of noise at the map border do not refuse a scene
+    # noisy depth: median fusion of per-frame cell means, believed poses levelled on the table, and specks of
+    # noise at the map border do not refuse a scene (docs/sensing.md measures each against the exact-depth rules)
+    live: LiveConfig = LiveConfig(border_open=1, fusion="robust", level_table=True)
     gripper: sim.GripperConfig = sim.GripperConfig()
     figures: bool = True
 
@@ -164,6 +169,13 @@ def run(config: RobustnessConfig, out_dir: str | Path | None = None, progress: b
     rows, t0 = [], time.perf_counter()
     keys_o, keys_t = split_keys(config.seed, config.objects), split_keys(config.seed, config.tasks)
     todo = settings(config)
+    scenes = {}   # one scene per object and task: every setting reuses its compiled physics and scan
+
+    def scene_of(name):
+        if name not in scenes:
+            scenes[name] = sim.make_scene(name, gripper=config.gripper)
+        return scenes[name]
+
     with Progress(total=len(todo) * (len(config.objects) + len(config.tasks)), desc="robustness",
                   enabled=progress) as bar:
         for st in todo:
@@ -171,19 +183,20 @@ def run(config: RobustnessConfig, out_dir: str | Path | None = None, progress: b
             t1 = time.perf_counter()
             for name in config.objects:
                 r, _ = run_object(name, "reach", config.reach_scenes, keys_o[name], config.live, config.gripper,
-                                  config.yaw_range_deg, None, None, sensing=st.sensing)
+                                  config.yaw_range_deg, None, None, sensing=st.sensing, scene=scene_of(name))
                 row["objects"][name] = _row(r, reach_measure)
                 bar.update(1, postfix=f"{st.name}: {name}")
             for name in config.tasks:
                 r, _ = run_object(name, name, config.task_scenes, keys_t[name], config.live, config.gripper,
-                                  config.yaw_range_deg, None, None, sensing=st.sensing)
+                                  config.yaw_range_deg, None, None, sensing=st.sensing, scene=scene_of(name))
                 row["tasks"][name] = _row(r, task_measure)
                 bar.update(1, postfix=f"{st.name}: {name}")
             row["wall_s"] = time.perf_counter() - t1
             rows.append(row)
-            # every setting compiles its own exploration (the sensing is static): drop the executables of the
-            # last one, or XLA:CPU's JIT runs out of mappable code memory after a dozen settings
-            jax.clear_caches()
+            # every setting compiles its own exploration (the sensing is static): drop those executables of the
+            # last one, or XLA:CPU's JIT runs out of mappable code memory after a dozen settings (the physics,
+            # the same in every setting, stays compiled)
+            clear_exploration_programs()
     table = format_table(rows)
     results = {"study": "robustness", "table": table, "settings": rows, "config": to_dict(config),
                "wall_s": time.perf_counter() - t0}

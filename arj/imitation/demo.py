@@ -50,7 +50,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from arj.geometry import (DEFAULT_OBJECT_THRESHOLD, HeightmapSpec, Intrinsics, fuse_heightmap, object_area)
+from arj.geometry import (DEFAULT_OBJECT_THRESHOLD, HeightmapSpec, Intrinsics, RobustFusionConfig, fuse_heightmap,
+                          fuse_heightmap_robust, object_area)
 from arj.io import Array, FileFormatError, Schema, Value, check_arrays, load_arrays, save_arrays
 
 __all__ = ["Demo", "make_demo", "save_demo", "load_demo", "DEMO_FORMAT", "DEMO_VERSION", "DEMO_SCHEMA",
@@ -199,9 +200,12 @@ def _validate(d: Demo) -> Demo:
 
 
 def make_demo(task: str, depths, T_world_cam, intrinsics: Intrinsics, spec: HeightmapSpec, X_demo_start, actions,
-              control_dt: float, gripper_box=None, object_threshold: float = DEFAULT_OBJECT_THRESHOLD) -> Demo:
+              control_dt: float, gripper_box=None, object_threshold: float = DEFAULT_OBJECT_THRESHOLD,
+              fusion: RobustFusionConfig | None = None) -> Demo:
     """Fuse the scan into ``h_demo`` and assemble a ``Demo`` checked against ``DEMO_SCHEMA`` (arrays as float32
-    NumPy; ``depths`` / ``T_world_cam`` / ``actions`` must be real numbers in the documented units)."""
+    NumPy; ``depths`` / ``T_world_cam`` / ``actions`` must be real numbers in the documented units).
+    ``fusion``: None fuses with ``fuse_heightmap`` (each cell's highest point), a ``RobustFusionConfig`` with
+    ``fuse_heightmap_robust`` (for noisy depth; the live phase should fuse the same way: ``LiveConfig.fusion``)."""
     for name, x in (("depths", depths), ("T_world_cam", T_world_cam), ("X_demo_start", X_demo_start),
                     ("actions", actions)):
         kind = np.asarray(x).dtype.kind
@@ -211,7 +215,10 @@ def make_demo(task: str, depths, T_world_cam, intrinsics: Intrinsics, spec: Heig
     T_world_cam = np.asarray(T_world_cam, np.float32)
     gripper_box = (np.array([[1, 1, 1], [-1, -1, -1]], np.float32) if gripper_box is None
                    else np.asarray(gripper_box, np.float32))
-    hm = fuse_heightmap(depths, intrinsics, T_world_cam, spec, gripper_box=gripper_box)
+    if fusion is None:
+        hm = fuse_heightmap(depths, intrinsics, T_world_cam, spec, gripper_box=gripper_box)
+    else:
+        hm = fuse_heightmap_robust(depths, intrinsics, T_world_cam, spec, gripper_box=gripper_box, config=fusion)
     h = np.asarray(hm.height)
     return _validate(Demo(task=task, depths=depths, T_world_cam=T_world_cam, intrinsics=intrinsics, spec=spec,
                           h_demo=h, seen=np.asarray(hm.seen), v_demo=int(object_area(h, object_threshold)),

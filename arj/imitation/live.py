@@ -16,8 +16,11 @@ Live phase (thesis 5.1.2, ``align_and_repeat``), batched over K scenes with ``ja
    ahead of time, then run once and timed: ``LiveResult.align_ms_per_scene``).
 3. **Refuse or act.** A scene is *refused* (a reported, counted outcome; nothing is executed) when the
    alignment is invalid, its ``confidence`` is below ``min_confidence``, or the live object touches the
-   border of the map (partly outside the workspace). Before refusing for low confidence after a walk, the
-   scene gets the scripted scan fused in and is aligned again (``LiveConfig.look_again``).
+   border of the map (partly outside the workspace); with clutter (the map search, ``LiveConfig.search``,
+   docs/clutter.md) also when a second placement matches within ``max_peak_ratio`` of the best (an identical
+   object) or the best matches below ``min_match_score`` (the object is not there). Before refusing for low
+   confidence (or, with the map search, for either of those) after a walk, the scene gets the scripted scan
+   fused in and is aligned again (``LiveConfig.look_again``).
 4. **Move and replay.** The position controller servos the end effector to ``T @ X_demo_start``
    (``move_steps`` control periods), then the recorded velocities are replayed open-loop, all in one
    ``lax.scan`` of ``arj.sim.gripper.step`` (one physics compile per scene model).
@@ -38,9 +41,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from arj import parallel
-from arj.align import XLA_CPU_OPTIONS, AlignBank, align_batch, make_align_bank
+from arj.align import XLA_CPU_OPTIONS, AlignBank, align_batch, component_mask, make_align_bank
 from arj.config import check_fields, field
-from arj.geometry import (HeightmapSpec, empty_heightmap, fuse_heightmap, invert, matmul, merge_heightmaps,
+from arj.geometry import (HeightmapSpec, LevelConfig, RobustFusionConfig, empty_heightmap, empty_robust_heightmap,
+                          fuse_heightmap, fuse_heightmap_robust, invert, level_camera_poses, matmul,
+                          merge_heightmaps, merge_robust_heightmaps,
                           object_area, object_mask, se3_log, wrap_angle, yaw_of)
 from arj.imitation.demo import Demo, make_demo
 from arj.imitation.experts import ExpertConfig, expert_actions
@@ -48,12 +53,16 @@ from arj import sim
 from arj.sim.calibration import DEMO_SCENE, SensingConfig, believed_intrinsics, sense_frames
 from arj.sim.scan import SCAN_MAX_DEPTH, default_scan_poses, render_views, scan as scripted_scan
 
-__all__ = ["LiveConfig", "LiveResult", "record_demo", "live_spec", "explore_scan", "align_and_repeat",
-           "replay", "check_outcome", "DemoCheck", "check_demo_period", "REACH_POS_TOL_MM", "REACH_YAW_TOL_DEG",
-           "reach_success"]
+__all__ = ["LiveConfig", "LiveResult", "record_demo", "live_spec", "explore_scan", "clear_exploration_programs",
+           "align_and_repeat",
+           "replay", "ReplayTrajectory", "replay_trajectory", "check_outcome", "DemoCheck", "check_demo_period", "REACH_POS_TOL_MM", "REACH_YAW_TOL_DEG",
+           "reach_success", "demo_object_mask", "scene_object_mask", "SEARCH_MODES", "OBJECT_MASKS"]
 
 REACH_POS_TOL_MM = 10.0   # a reach succeeds below 1 cm of TCP position error ...
 REACH_YAW_TOL_DEG = 5.0   # ... and 5 deg of finger-axis yaw error against the true reference pose
+FUSIONS = ("max", "robust")   # LiveConfig.fusion
+SEARCH_MODES = ("auto", "window", "map")   # LiveConfig.search
+OBJECT_MASKS = ("component", "all")        # LiveConfig.object_mask
 
 
 def reach_success(pos_err_mm, yaw_err_deg):
@@ -81,6 +90,29 @@ class LiveConfig:
       fuse the scripted scan into that scene's ``h_live`` and align it again before refusing (the walk stops
       on V(h_live), which can be reached before the object's small asymmetric parts -- the drawer's handles --
       are seen well enough to tell it from its flip).
+    fusion: how depth frames become a heightmap, in the demo and in the live scenes alike: ``"max"`` (the
+      thesis' rule, ``arj.geometry.fuse_heightmap``: each cell's highest point; right for exact depth) or
+      ``"robust"`` (``arj.geometry.fuse_heightmap_robust`` with ``robust``: per frame the mean of a cell's
+      points, over frames their median, despeckled -- for noisy depth such as a D435's; docs/sensing.md).
+    robust: the ``arj.geometry.RobustFusionConfig`` of ``fusion = "robust"`` (the dotted keys ``live.robust.*``).
+    level_table: before fusing, correct each frame's believed camera pose so that the table it sees is level
+      at z = 0 (``arj.geometry.level_camera_poses``): removes the tilt of a hand-eye rotation error or of the
+      arm's pose noise, in the demo and the live scenes (the yaw and horizontal parts of an error remain).
+    search: how the live map is searched for the demo object (docs/clutter.md): ``"window"`` (the thesis'
+      search: each live map is cropped around the centroid of ALL its object cells -- right when the object is
+      alone on the table), ``"map"`` (the object's template, ``object_mask`` of ``h_demo``, is correlated with
+      the whole live map over all yaws, so other objects compete only through their shape; refusal also by
+      ``max_peak_ratio`` and ``min_match_score``), or ``"auto"``: ``"map"`` when ``align_and_repeat`` is given
+      distractor poses with a distractor on the table or a demo mask, else ``"window"`` (so a scene without
+      clutter is aligned exactly as before).
+    object_mask: the object of interaction in ``h_demo`` for the map search when no ``demo_mask`` is given:
+      ``"component"`` (the connected component of object cells under -- or nearest to -- the start pose
+      ``X_demo_start``'s (x, y): click-free, for recordings too) or ``"all"`` (every object cell).
+    max_peak_ratio: map search: refuse when the best placement at least half the object's radius away from the
+      chosen one scores at least this fraction of it (two placements match alike: a second identical object).
+      Above 1 never refuses for it; the ratio is ``LiveResult.peak_ratio``.
+    min_match_score: map search: refuse when the chosen placement's score (the Pearson correlation of template
+      and live map under the template's support, ``LiveResult.score``) is below this (the object is not there).
     devices: how many devices the K scenes are laid out over (``arj.parallel``: 1 = the default device, as
       before; 0 = every device ``jax.devices()`` lists, all hosts of a ``jax.distributed`` job; K = the first
       K). K is padded to a multiple of the device count by repeating the last scene, whose copies are dropped
@@ -98,11 +130,34 @@ class LiveConfig:
     map_margin: float = field(0.03, ge=0.0)
     pixel_size: float = field(0.002, gt=0.0, le=0.02)
     look_again: bool = field(True, help="unsure after the walk: fuse the scripted scan and align again")
+    fusion: str = field("max", choices=FUSIONS, help="depth frames -> heightmap: 'max' (each cell's highest "
+                        "point, for exact depth) or 'robust' (median of per-frame cell means, for noisy depth)")
+    robust: RobustFusionConfig = RobustFusionConfig()
+    level_table: bool = field(False, help="level each frame's believed camera pose on the table plane first")
+    search: str = field("auto", choices=SEARCH_MODES, help="'window': crop the live map around all its object "
+                        "cells (an object alone); 'map': search the demo object's template over the whole live "
+                        "map (clutter); 'auto': 'map' when the live scenes hold distractors")
+    object_mask: str = field("component", choices=OBJECT_MASKS, help="the object of interaction in h_demo (map "
+                             "search): 'component' under the start pose, or 'all' object cells")
+    max_peak_ratio: float = field(0.9, gt=0.0, help="map search: refuse when a placement elsewhere scores at least "
+                                  "this fraction of the best (two alike objects); > 1 never")
+    min_match_score: float = field(0.7, ge=-1.0, le=1.0, help="map search: refuse below this match score (the "
+                                   "object is not there)")
     devices: int = field(1, ge=0, help="devices the live scenes are laid out over (jax.sharding): 1 = the "
                                        "default device, 0 = all")
 
     def __post_init__(self):
         check_fields(self)
+
+    @property
+    def robust_fusion(self) -> RobustFusionConfig | None:
+        """The ``RobustFusionConfig`` the maps are fused with, or None for ``fusion = "max"``."""
+        return self.robust if self.fusion == "robust" else None
+
+    @property
+    def level(self) -> LevelConfig | None:
+        """The ``LevelConfig`` of ``level_table``, or None when the believed poses are used as they are."""
+        return LevelConfig() if self.level_table else None
 
 
 class DemoCheck(NamedTuple):
@@ -122,9 +177,11 @@ class LiveResult(NamedTuple):
     align_yaw_err_deg: [K] error of ``T @ X_demo_start`` against the true target; frames_used: int [K];
     v_live: int [K] V(h_live) when exploration stopped; confidence, score, dyaw_deg: [K];
     T: [K, 4, 4]; scores: [K, A] and angles_deg [A] the score curves; h_live: [K, rows, cols];
-    align_ms_per_scene: wall time of the batched alignment / K (ms; compiled ahead of time, run once); looked_again: bool [K]
-    the scenes that were unsure after the explorer and got the scripted scan too (``LiveConfig.look_again``;
-    their ``frames_used`` counts both, their ``v_live`` is V of the merged map).
+    align_ms_per_scene: wall time of the batched alignment / K (ms; compiled ahead of time, run once);
+    looked_again: bool [K] the scenes that were unsure after the explorer and got the scripted scan too (``LiveConfig.look_again``;
+    their ``frames_used`` counts both, their ``v_live`` is V of the merged map); peak_ratio: float [K] the map
+    search's second-placement score ratio (``arj.align.Alignment.peak_ratio``; 0 with the window search);
+    search: ``"window"`` or ``"map"``, the search that ran.
     """
 
     poses: np.ndarray
@@ -145,6 +202,8 @@ class LiveResult(NamedTuple):
     h_live: np.ndarray
     align_ms_per_scene: float
     looked_again: np.ndarray
+    peak_ratio: np.ndarray = None
+    search: str = "window"
 
 
 def live_spec(scene, cfg: LiveConfig = LiveConfig()) -> HeightmapSpec:
@@ -200,6 +259,68 @@ def replay(scene, data, T_start, actions, cfg: LiveConfig = LiveConfig()):
                          jnp.float32(cfg.w_max))
 
 
+class ReplayTrajectory(NamedTuple):
+    """The simulator state of K scenes through ``replay_trajectory``, S = ``move_steps + T`` control periods
+    (index 0: the state before the first period, index s: after period s): every ``mjx.Data`` field that
+    places a body, so ``mjx.kinematics`` on a ``data`` with these fields restores each step's geom poses (for
+    rendering). JAX arrays with leading K.
+
+    qpos: float32[K, S + 1, nq] joint positions (the gripper's joints and fingers, a free-jointed object,
+    planar object roots, the object's own joints); mocap_pos: float32[K, S + 1, nmocap, 3] (m) and
+    mocap_quat: float32[K, S + 1, nmocap, 4] (w, x, y, z) the mocap bodies (single-body objects, distractors);
+    ctrl: float32[K, S + 1, nu] the actuator targets (the commanded gripper pose ``arj.sim.fk(ctrl[:6])``).
+    """
+
+    qpos: jax.Array
+    mocap_pos: jax.Array
+    mocap_quat: jax.Array
+    ctrl: jax.Array
+
+
+@partial(jax.jit, static_argnums=(0, 4))
+def _replay_trajectory_batch(scene, data, T_target, actions, move_steps, v_max, w_max):
+    # the same servo + replay as _replay_batch (one lax.scan of sim.step), recording the state after each period;
+    # a separate program, so replay / align_and_repeat compile and run exactly as without it
+    g0 = actions[0, 6] if actions.shape[0] else jnp.float32(0.0)
+    n_act = actions.shape[0]
+
+    def rec(d):
+        return ReplayTrajectory(d.qpos, d.mocap_pos, d.mocap_quat, d.ctrl)
+
+    def one(d, T):
+        def body(d, k):
+            servo = _servo_action(scene, d, T, g0, v_max, w_max)
+            a = jnp.where(k < move_steps, servo, actions[jnp.clip(k - move_steps, 0, max(n_act - 1, 0))])
+            d = sim.step(scene, d, a)
+            return d, rec(d)
+
+        first = rec(d)
+        d, traj = jax.lax.scan(body, d, jnp.arange(move_steps + n_act))
+        traj = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b], 0), first, traj)
+        return d, traj
+
+    return jax.vmap(one)(data, T_target)
+
+
+def replay_trajectory(scene, data, T_start, actions, cfg: LiveConfig = LiveConfig()):
+    """``replay`` that also records the way: servo the TCP of K scenes (batched ``data``) to ``T_start``
+    float[K, 4, 4] in ``cfg.move_steps`` control periods, then replay ``actions`` float[T, 7] open-loop, in one
+    ``lax.scan`` of ``arj.sim.step``. Returns ``(final, trajectory)``: the batched final ``mjx.Data`` (the
+    state ``replay`` returns, up to float32 noise of a different batch) and a ``ReplayTrajectory`` of S + 1 =
+    ``move_steps + T + 1`` states per scene (for the videos of the live phase; ``replay`` and
+    ``align_and_repeat`` do not use it, so their compiled programs are unchanged)."""
+    actions = sim.check_action(actions)
+    if actions.ndim != 2:
+        raise ValueError(f"actions.shape={tuple(actions.shape)}: expected (T, 7)")
+    T_start = jnp.asarray(T_start, jnp.float32)
+    K = int(data.qpos.shape[0]) if data.qpos.ndim == 2 else 0
+    if K < 1 or T_start.shape != (K, 4, 4):
+        raise ValueError(f"T_start.shape={tuple(T_start.shape)}, data.qpos.shape={tuple(data.qpos.shape)}: "
+                         "expected batched scenes (K, nq) and one start pose (K, 4, 4) per scene")
+    return _replay_trajectory_batch(scene, data, T_start, actions, int(cfg.move_steps), jnp.float32(cfg.v_max),
+                                    jnp.float32(cfg.w_max))
+
+
 def check_demo_period(scene, demo: Demo) -> None:
     """Refuse (ValueError) a demo whose ``control_dt`` differs from the scene's control period (relative
     1e-6): its action rows are replayed one per scene period, so a 0.1 s log in a 0.05 s scene would replay
@@ -218,11 +339,15 @@ def _task_of(scene, task: str):
 
 
 def record_demo(scene, task: str, cfg: LiveConfig = LiveConfig(), expert: ExpertConfig = ExpertConfig(),
-                scan_poses=None, sensing: SensingConfig | None = None) -> tuple[Demo, DemoCheck]:
+                scan_poses=None, sensing: SensingConfig | None = None,
+                distractor_poses=None) -> tuple[Demo, DemoCheck]:
     """Record the demonstration of ``task`` ("reach" or the scene's task object) in the demo scene.
 
     ``sensing``: what the robot records of the rendered scan (``arj.sim.calibration.SensingConfig``: D435 depth
     noise, believed camera poses and intrinsics, drawn for ``DEMO_SCENE``); None = exactly what is rendered.
+    ``distractor_poses``: None (the thesis' demo: the object alone) or float[N, 3] poses (x, y, yaw) of the
+    scene's N distractors in the demo scene (``arj.sim.clutter``; then give ``align_and_repeat`` a demo mask,
+    e.g. ``scene_object_mask``, or rely on ``LiveConfig.object_mask``).
     Returns ``(demo, check)``: the ``Demo`` (scan, ``h_demo`` over ``live_spec``, ``X_demo_start``, the
     expert's actions) and the expert replayed from ``X_demo_start`` in the demo scene with physics.
     Raises ValueError when the expert fails in its own demo scene (a broken expert, not a result)."""
@@ -230,16 +355,23 @@ def record_demo(scene, task: str, cfg: LiveConfig = LiveConfig(), expert: Expert
         raise ValueError(f"task={task!r}: expected 'reach' or the scene's object {scene.info.object.name!r}")
     spec = live_spec(scene, cfg)
     d0 = scene.data0
+    if distractor_poses is not None:
+        dp = sim.check_distractor_poses(scene, jnp.asarray(distractor_poses, jnp.float32)[None], 1)
+        d0 = jax.tree_util.tree_map(lambda x: x[0], sim.live_data(
+            scene, jnp.asarray(scene.info.demo_pose, jnp.float32)[None], dp))
     frames = scripted_scan(scene, d0, T_world_ee=scan_poses)
     depth, T_cam, intr = frames.depth, frames.T_world_cam, scene.info.intrinsics
     if sensing is not None and not sensing.exact:
         depth, T_cam, intr = sense_frames(sensing, depth, frames.gray, T_cam, intr, DEMO_SCENE)
+    box = scene.info.gripper.gripper_box_array()
+    if cfg.level is not None:
+        T_cam = level_camera_poses(depth, intr, T_cam, gripper_box=box, max_depth=SCAN_MAX_DEPTH, config=cfg.level)
     X_start = np.asarray(sim.ee_pose(scene, d0), np.float64)
     T_obj = np.asarray(sim.object_T(scene, d0), np.float64)
     dt = scene.info.gripper.config.control_dt
     actions = expert_actions(task, scene.info.object, scene.info.gripper.tip_offset, T_obj, X_start, dt, expert)
     demo = make_demo(_task_of(scene, task), np.asarray(depth), np.asarray(T_cam), intr, spec, X_start, actions, dt,
-                     gripper_box=scene.info.gripper.gripper_box_array())
+                     gripper_box=box, fusion=cfg.robust_fusion)
     check = _check_outcome(scene, task, jax.tree_util.tree_map(lambda x: x[None], d0), X_start[None], actions, cfg)
     out = DemoCheck(bool(check[0][0]), float(check[1][0]), float(check[2][0]))
     if not out.success:
@@ -271,8 +403,8 @@ def check_outcome(scene, task: str, data, T_start, actions, cfg: LiveConfig = Li
     return _check_outcome(scene, task, data, T_start, actions, cfg)
 
 
-@partial(jax.jit, static_argnums=(0, 3, 6, 7))
-def _explore_batch(scene, data, T_world_ee, spec, v_demo, area_tolerance, threshold, sensing):
+@partial(jax.jit, static_argnums=(0, 3, 6, 7, 8, 9))
+def _explore_batch(scene, data, T_world_ee, spec, v_demo, area_tolerance, threshold, sensing, fusion, level):
     frames = jax.vmap(lambda d: render_views(scene, d, T_world_ee))(data)
     intr = scene.info.intrinsics
     depths, T_cams = frames.depth, frames.T_world_cam
@@ -282,40 +414,65 @@ def _explore_batch(scene, data, T_world_ee, spec, v_demo, area_tolerance, thresh
             depths, frames.gray, T_cams, jnp.arange(K, dtype=jnp.uint32))
         intr = believed_intrinsics(intr, sensing.calibration)
     box = jnp.asarray(scene.info.gripper.gripper_box_array())
+    if level is not None:     # LiveConfig.level_table: each frame's believed pose levelled on the table it sees
+        T_cams = jax.vmap(lambda d, t: level_camera_poses(d, intr, t, gripper_box=box, max_depth=SCAN_MAX_DEPTH,
+                                                          config=level))(depths, T_cams)
     target = (1.0 - area_tolerance) * v_demo
+    if fusion is None:
+        empty = empty_heightmap(spec)
+
+        def fuse(depth, T, hm):
+            return fuse_heightmap(depth[None], intr, T[None], spec, gripper_box=box, max_depth=SCAN_MAX_DEPTH,
+                                  prior=hm)
+    else:
+        empty = empty_robust_heightmap(spec, fusion)
+
+        def fuse(depth, T, hm):
+            return fuse_heightmap_robust(depth[None], intr, T[None], spec, gripper_box=box,
+                                         max_depth=SCAN_MAX_DEPTH, prior=hm, config=fusion)
 
     def one(depths, T_cam):
         def body(carry, x):
             hm, done, used = carry
             depth, T = x
-            new = fuse_heightmap(depth[None], intr, T[None], spec, gripper_box=box, max_depth=SCAN_MAX_DEPTH,
-                                 prior=hm)
+            new = fuse(depth, T, hm)
             hm = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), hm, new)
             used = used + (~done).astype(jnp.int32)
             v = object_area(hm.height, threshold)
             done = done | (v >= target)
             return (hm, done, used), v
 
-        (hm, done, used), v_trace = jax.lax.scan(body, (empty_heightmap(spec), jnp.bool_(False), jnp.int32(0)),
-                                                 (depths, T_cam))
+        (hm, done, used), v_trace = jax.lax.scan(body, (empty, jnp.bool_(False), jnp.int32(0)), (depths, T_cam))
         return hm, used, v_trace
 
     return jax.vmap(one)(depths, T_cams)
 
 
+def clear_exploration_programs() -> None:
+    """Drop the compiled programs of ``explore_scan`` (one per scene, sensing, fusion and levelling setting): a
+    study that runs many sensing settings calls it between them, so XLA:CPU's JIT does not run out of code
+    memory; the physics and alignment programs stay compiled."""
+    _explore_batch.clear_cache()
+
+
 def explore_scan(scene, data, demo: Demo, T_world_ee=None, cfg: LiveConfig = LiveConfig(),
-                 sensing: SensingConfig | None = None):
+                 sensing: SensingConfig | None = None, stop: bool = True):
     """Scripted exploration of K live scenes (batched ``data``): fuse the scan's frames in order until V(h_live)
     reaches the demo's within ``cfg.area_tolerance``. ``T_world_ee``: [N, 4, 4] TCP poses (default the scene's
     scripted scan). ``sensing``: what the robot records of each rendered frame (scene k draws its own noise;
-    ``arj.sim.calibration``), None = exact. Returns ``(Heightmap [K, rows, cols], frames_used int[K], v_trace
-    int[K, N])``."""
+    ``arj.sim.calibration``), None = exact. ``cfg.fusion`` / ``cfg.level_table`` choose the fusion rule and the
+    table levelling of the believed poses. Returns ``(Heightmap [K, rows, cols] -- a ``RobustHeightmap`` with
+    ``fusion = "robust"``, the same ``height`` / ``seen`` fields --, frames_used int[K], v_trace int[K, N])``.
+    ``stop=False`` fuses every frame (the map search: with clutter on the table V(h_live) no longer measures the
+    object)."""
     if T_world_ee is None:
         T_world_ee = default_scan_poses(scene)
     T_world_ee = jnp.asarray(T_world_ee, jnp.float32)
     sensing = None if sensing is None or sensing.exact else sensing
-    return _explore_batch(scene, data, T_world_ee, demo.spec, jnp.float32(demo.v_demo),
-                          jnp.float32(cfg.area_tolerance), float(demo.object_threshold), sensing)
+    v_target = jnp.float32(demo.v_demo if stop else jnp.inf)
+    return _explore_batch(scene, data, T_world_ee, demo.spec, v_target,
+                          jnp.float32(cfg.area_tolerance), float(demo.object_threshold), sensing,
+                          cfg.robust_fusion, cfg.level)
 
 
 def _open_mask(m, k: int):
@@ -334,15 +491,27 @@ def _touches_border(h, threshold, cells, open_cells: int = 0):
     return jnp.any(m & ~inner, axis=(-2, -1))
 
 
+def _unsure(al, cfg: LiveConfig, map_search: bool):
+    """bool[K]: the alignments refused on their own numbers -- confidence below ``min_confidence`` and, for the
+    map search, a second placement within ``max_peak_ratio`` or a match score below ``min_match_score``."""
+    bad = al.confidence < cfg.min_confidence
+    if map_search:
+        bad = bad | (al.peak_ratio >= cfg.max_peak_ratio) | (al.score < cfg.min_match_score)
+    return bad
+
+
 def _look_again(scene, data, demo, abank, cfg: LiveConfig, walked: bool, hm, al, used, v_live, sensing=None):
-    """``LiveConfig.look_again``: for the valid scenes aligned below ``min_confidence`` after a walk
-    (``walked``), fuse the scripted scan into ``hm`` and align again. Returns ``(hm, al, used, v_live,
-    looked_again bool[K])`` with only those scenes changed."""
-    again = np.asarray(al.valid & (al.confidence < cfg.min_confidence))
+    """``LiveConfig.look_again``: for the valid scenes whose alignment after a walk (``walked``) is unsure
+    (``_unsure``: below ``min_confidence``; with the map search also the two refusal rules of clutter), fuse the
+    scripted scan into ``hm`` and align again. Returns ``(hm, al, used, v_live, looked_again bool[K])`` with
+    only those scenes changed."""
+    map_search = abank.search is not None
+    again = np.asarray(al.valid & _unsure(al, cfg, map_search))
     if not (cfg.look_again and walked and again.any()):
         return hm, al, used, v_live, np.zeros(again.shape, bool)
-    hm_scan, used_scan, _ = explore_scan(scene, data, demo, None, cfg, sensing)
-    merged = merge_heightmaps(hm, hm_scan)
+    hm_scan, used_scan, _ = explore_scan(scene, data, demo, None, cfg, sensing, stop=not map_search)
+    merged = (merge_heightmaps(hm, hm_scan) if cfg.robust_fusion is None
+              else merge_robust_heightmaps(hm, hm_scan, cfg.robust_fusion))
     al2 = align_batch(abank, merged.height)
     pick = jnp.asarray(again)
 
@@ -388,9 +557,56 @@ def _layout(poses: np.ndarray, devices: int):
     return parallel.shard_leading(mesh), parallel.pad_leading(poses, parallel.padded_size(poses.shape[0], n))
 
 
+def demo_object_mask(demo: Demo, rule: str = "component") -> np.ndarray:
+    """bool[rows, cols] the object of interaction in ``demo.h_demo`` (``LiveConfig.object_mask``):
+    ``"component"``, the connected component of object cells (above ``demo.object_threshold``) under -- or
+    nearest to -- the start pose ``X_demo_start``'s (x, y) (``arj.align.component_mask``; click-free, so it
+    serves recordings too; a distractor touching the object in the demo joins it), or ``"all"``, every
+    object cell. ValueError for another ``rule``."""
+    if rule not in OBJECT_MASKS:
+        raise ValueError(f"rule={rule!r}: expected one of {list(OBJECT_MASKS)}")
+    h = np.asarray(demo.h_demo, np.float32)
+    if rule == "all":
+        return h > demo.object_threshold
+    xy = np.asarray(demo.X_demo_start, np.float64)[:2, 3]
+    return np.asarray(component_mask(h, demo.spec, xy, demo.object_threshold))
+
+
+def scene_object_mask(scene, demo: Demo, data=None, scan_poses=None) -> np.ndarray:
+    """bool[rows, cols] the simulator's mask of the object of interaction in ``demo.h_demo``: the cells of
+    ``demo.spec`` above ``demo.object_threshold`` both in ``h_demo`` and in the scripted scan of the demo scene
+    ``data`` (default ``scene.data0``) re-rendered with every distractor parked -- the object's own geoms only.
+    For ``align_and_repeat(demo_mask=...)`` when the demo scene holds distractors that touch the object."""
+    d = scene.data0 if data is None else data
+    nd = len(scene.info.distractors)
+    d = sim.set_distractor_poses(scene, d, sim.parked_poses(1, nd)[0])   # render_views runs the kinematics
+    frames = scripted_scan(scene, d, T_world_ee=scan_poses)
+    hm = fuse_heightmap(frames.depth, scene.info.intrinsics, frames.T_world_cam, demo.spec,
+                        gripper_box=scene.info.gripper.gripper_box_array(), max_depth=SCAN_MAX_DEPTH)
+    thr = demo.object_threshold
+    return (np.asarray(hm.height) > thr) & (np.asarray(demo.h_demo) > thr)
+
+
+def _search_of(cfg: LiveConfig, abank, distractor_poses, demo_mask) -> str:
+    if abank is not None:
+        return "window" if abank.search is None else "map"
+    if cfg.search != "auto":
+        return cfg.search
+    cluttered = distractor_poses is not None and bool(np.any(~np.asarray(sim.is_parked(distractor_poses))))
+    return "map" if cluttered or demo_mask is not None else "window"
+
+
+def _pad_scenes(a: np.ndarray, n: int) -> np.ndarray:
+    """``a`` [K, ...] padded to [n, ...] by repeating its last scene (the multi-device layout of ``_layout``)."""
+    return a if a.shape[0] == n else np.concatenate([a, np.repeat(a[-1:], n - a.shape[0], 0)])
+
+
+_NO_STOP = 2 ** 30   # V(h_demo) handed to an explorer that must use its whole budget (the map search)
+
+
 def align_and_repeat(scene, demo: Demo, poses, task: str, cfg: LiveConfig = LiveConfig(),
                      abank: AlignBank | None = None, explore_poses=None, explorer=None,
-                     sensing: SensingConfig | None = None) -> LiveResult:
+                     sensing: SensingConfig | None = None, distractor_poses=None, demo_mask=None) -> LiveResult:
     """The live phase in K scenes at once (see the module docstring).
 
     Args:
@@ -400,7 +616,8 @@ def align_and_repeat(scene, demo: Demo, poses, task: str, cfg: LiveConfig = Live
       poses: float[K, 3] live object poses (x, y, yaw) -- used to build the scenes and to score them, never
         by the method.
       task: "reach" or the scene's task.
-      abank: a prebuilt ``make_align_bank(demo.h_demo, demo.spec)`` (built here if None).
+      abank: a prebuilt ``make_align_bank(demo.h_demo, demo.spec)`` (built here if None; a bank made with a
+        ``mask`` runs the map search).
       explore_poses: [N, 4, 4] exploration TCP poses of the scripted scan (default the scene's scan).
       explorer: None (the scripted scan, ``explore_scan``) or a callable ``explorer(scene, data, demo,
         area_tolerance)`` with ``explore_scan``'s contract: stop each scene at V(h_live) >= (1 -
@@ -411,6 +628,14 @@ def align_and_repeat(scene, demo: Demo, poses, task: str, cfg: LiveConfig = Live
         hand-eye / intrinsics / arm errors; scene k draws its own noise); None = exactly what is rendered. The
         demo should be recorded with the same ``sensing`` (``record_demo``): one robot. Only with the scripted
         scan (``explorer=None``) for now.
+      distractor_poses: None (the distractors stay parked) or float[K, N, 3] poses (x, y, yaw) of the scene's N
+        distractors per live scene (``arj.sim.clutter.sample_clutter``) -- like ``poses``, only to build the
+        scenes. With one on the table, ``cfg.search = "auto"`` runs the map search (docs/clutter.md): the
+        template is ``demo_mask`` (or ``cfg.object_mask``) of ``h_demo``, the explorer uses its whole budget
+        (V(h_live) no longer measures the object), and a scene is also refused when a second placement scores
+        within ``cfg.max_peak_ratio`` of the best or the best scores below ``cfg.min_match_score``.
+      demo_mask: None or bool[rows, cols] the object of interaction in ``h_demo`` (e.g. ``scene_object_mask``);
+        given, the map search runs.
     Returns a ``LiveResult``.
     """
     if explorer is not None and explore_poses is not None:
@@ -419,26 +644,45 @@ def align_and_repeat(scene, demo: Demo, poses, task: str, cfg: LiveConfig = Live
     if explorer is not None and sensing is not None:
         raise ValueError("sensing with an explorer: the sensor and calibration model runs on the scripted scan "
                          "only for now (explorer=None)")
+    if explorer is not None and (cfg.fusion != "max" or cfg.level_table):
+        raise ValueError(f"live.fusion={cfg.fusion!r}, live.level_table={cfg.level_table} with an explorer: robust "
+                         "fusion and table levelling run on the scripted scan only for now (explorer=None; the "
+                         "guided walk fuses with 'max')")
     poses = np.asarray(poses, np.float32)
     if poses.ndim != 2 or poses.shape[1] != 3 or poses.shape[0] < 1:
         raise ValueError(f"poses.shape={poses.shape}: expected (K, 3) live object poses (x, y, yaw), K >= 1")
     K = poses.shape[0]
+    dp = None if distractor_poses is None else np.asarray(sim.check_distractor_poses(scene, distractor_poses, K))
+    if demo_mask is not None:
+        demo_mask = np.asarray(demo_mask)
+        if demo_mask.shape != demo.spec.shape or demo_mask.dtype != bool:
+            raise ValueError(f"demo_mask.shape={demo_mask.shape}, dtype={demo_mask.dtype}: expected "
+                             f"bool{list(demo.spec.shape)} (the object of interaction in h_demo)")
+    search = _search_of(cfg, abank, dp, demo_mask)
     put, poses = _layout(poses, cfg.devices)
     check_demo_period(scene, demo)
-    data = put(sim.live_data(scene, jnp.asarray(poses)))
-    if abank is None:
-        abank = make_align_bank(demo.h_demo, demo.spec, threshold=demo.object_threshold)
-    if explorer is None:
-        hm, used, v_trace = explore_scan(scene, data, demo, explore_poses, cfg, sensing)
+    if dp is None:
+        data = put(sim.live_data(scene, jnp.asarray(poses)))
     else:
-        hm, used, v_trace = explorer(scene, data, demo, cfg.area_tolerance)
+        data = put(sim.live_data(scene, jnp.asarray(poses), jnp.asarray(_pad_scenes(dp, poses.shape[0]))))
+    if abank is None and search == "window":
+        abank = make_align_bank(demo.h_demo, demo.spec, threshold=demo.object_threshold)
+    elif abank is None:
+        mask = demo_object_mask(demo, cfg.object_mask) if demo_mask is None else demo_mask
+        abank = make_align_bank(demo.h_demo, demo.spec, threshold=demo.object_threshold, mask=mask)
+    map_search = search == "map"
+    if explorer is None:
+        hm, used, v_trace = explore_scan(scene, data, demo, explore_poses, cfg, sensing, stop=not map_search)
+    else:
+        hm, used, v_trace = explorer(scene, data, demo._replace(v_demo=_NO_STOP) if map_search else demo,
+                                     cfg.area_tolerance)
     al, align_s = _timed_align(abank, hm.height)
     align_ms = align_s * 1000.0 / poses.shape[0]
     v_live = v_trace[jnp.arange(poses.shape[0]), used - 1]
     hm, al, used, v_live, again = _look_again(scene, data, demo, abank, cfg, explorer is not None, hm, al, used,
                                               v_live, sensing)
-    refused = (~al.valid) | (al.confidence < cfg.min_confidence) | _touches_border(hm.height, demo.object_threshold,
-                                                                                  cfg.border_cells, cfg.border_open)
+    refused = (~al.valid) | _unsure(al, cfg, map_search) | _touches_border(hm.height, demo.object_threshold,
+                                                                         cfg.border_cells, cfg.border_open)
     X = jnp.asarray(demo.X_demo_start, jnp.float32)
     T_start = matmul(al.T, X)
     # true target of the alignment: the true object motion applied to the demo start pose
@@ -458,4 +702,5 @@ def align_and_repeat(scene, demo: Demo, poses, task: str, cfg: LiveConfig = Live
                       frames_used=cut(used), v_live=cut(v_live), confidence=cut(al.confidence),
                       score=cut(al.score), dyaw_deg=cut(al.dyaw_deg), T=cut(al.T), scores=cut(al.scores),
                       angles_deg=np.asarray(al.angles_deg[0]), h_live=cut(hm.height),
-                      align_ms_per_scene=float(align_ms), looked_again=cut(again))
+                      align_ms_per_scene=float(align_ms), looked_again=cut(again), peak_ratio=cut(al.peak_ratio),
+                      search=search)

@@ -1,4 +1,4 @@
-"""Layer 3: demonstrations in and out of the formats robots record -- image folders and ROS 2 bags.
+"""Layer 3: demonstrations in and out of the formats robots record -- image folders, ROS 2 bags, LeRobot datasets.
 
 arj keeps ONE internal demo format, ``arj.demo`` v1 (``arj.imitation.demo``). This module converts a
 recording into it and back (see ``docs/recordings.md``):
@@ -7,50 +7,64 @@ recording into it and back (see ``docs/recordings.md``):
   millimetres (0 = no reading), read and written with OpenCV (``cv2.imread(..., cv2.IMREAD_UNCHANGED)``).
 * **ROS 2 bag** (``import_rosbag`` / ``export_rosbag``, the optional extra ``arj[ros]``): MCAP or sqlite3
   storage read and written with the pure-Python ``rosbags`` package (no ROS install): ``sensor_msgs/Image``
-  depth (16UC1 mm or 32FC1 m), ``sensor_msgs/CameraInfo``, ``tf2_msgs/TFMessage`` on ``/tf`` and
+  depth (16UC1 mm or 32FC1 m), ``sensor_msgs/CameraInfo`` (a distorted lens -- plumb_bob,
+  rational_polynomial, equidistant -- is undone, ``undistort_depth``), ``tf2_msgs/TFMessage`` on ``/tf`` and
   ``/tf_static`` (the chains world -> camera optical frame and world -> end effector), the end-effector twist
-  ``geometry_msgs/TwistStamped`` (in the end-effector frame) and the gripper command ``std_msgs/Float32``.
+  ``geometry_msgs/TwistStamped`` (in the end-effector frame; optional: without it the twists are
+  differentiated from the EE poses) and the gripper command ``std_msgs/Float32``.
+* **LeRobot dataset** v3.0 (``import_lerobot`` / ``export_lerobot``, the optional extra ``arj[lerobot]`` =
+  pyarrow; ``arj.imitation.rec_lerobot``).
 
-Every importer builds an intermediate ``Recording`` (timestamps in s from the recording's first message,
-depths in m, poses as 4x4 camera/EE-to-world transforms) and finishes by ``recording_to_demo``, which
+Every importer builds an intermediate ``Recording`` (``arj.imitation.rec_common``: timestamps in s from the
+recording's first message, depths in m, poses as 4x4 camera/EE-to-world transforms) and finishes by
+``recording_to_demo``, which
 
 1. splits the recording: the scan segment = the depth frames before the interaction start (an option:
-   ``interaction_start`` in s, or ``scan_frames`` = the first N frames; default the first twist message),
-   the interaction = the twists and gripper commands from that time on;
+   ``interaction_start`` in s, or ``scan_frames`` = the first N frames; default the stored start, else the
+   first twist message, else the first gripper command), the interaction = the twists and gripper commands
+   from that time on;
 2. keeps the scan frames that have a camera pose within ``tolerance`` s of their stamp (the others are dropped
    and counted in the ``ImportReport``);
 3. takes ``X_demo_start`` = the EE pose nearest the interaction start (within ``tolerance``);
 4. resamples the interaction to ``control_dt`` by zero-order hold (the live phase replays one row per control
    period and holds it): row k is the last twist / gripper command stamped at or before
-   ``t_start + k control_dt + tolerance``; a gap longer than one period plus the tolerance is refused;
+   ``t_start + k control_dt + tolerance``; a gap longer than one period plus the tolerance is refused.
+   With ``twist='poses'`` (the default when the recording has no twists) row k's twist is instead
+   ``se3_log(inv(T_k) @ T_{k+1}) / control_dt`` of the EE poses nearest ``t_start + k control_dt``;
 5. calls ``arj.imitation.demo.make_demo``, which fuses ``h_demo`` and checks the ``arj.demo`` format.
 
 Bad input raises ``RecordingError`` (a ``arj.io.FileFormatError``, so a ``ValueError``) naming the file,
-topic or field and what was expected: a missing topic or file, an unknown image encoding, a broken tf chain,
-timestamps that do not increase, a depth unit that cannot be right (a median reading outside
-``DEPTH_MEDIAN_RANGE``), lens distortion, an empty segment. A partly broken recording never gives a silently
-wrong demo; the only tolerated loss is a scan frame without a pose (dropped and counted).
+topic, feature or field and what was expected: a missing topic or file, an unknown image encoding, a broken
+tf chain, timestamps that do not increase, a depth unit that cannot be right (a median reading outside
+``DEPTH_MEDIAN_RANGE``), an unknown lens model, an empty segment. A partly broken recording never gives a
+silently wrong demo; the only tolerated loss is a scan frame without a pose (dropped and counted).
 """
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
-from typing import NamedTuple, Sequence
+from typing import NamedTuple
 
 import numpy as np
 
-from arj.geometry import DEFAULT_OBJECT_THRESHOLD, HeightmapSpec, Intrinsics
-from arj.imitation.demo import Demo, make_demo
-from arj.io import FileFormatError, atomic_write_json
+from arj.geometry import Intrinsics
+from arj.imitation.demo import Demo
+from arj.imitation.rec_common import (DEFAULT_TOLERANCE, DEPTH_MEDIAN_RANGE, DISTORTION_MODELS, TWIST_SOURCES,
+                                      ImportReport, Recording, RecordingError, _check_depth_unit, _demo_meta,
+                                      _depth_mm, _export_times, _field, _matrix, _pose, _rot_to_quat,
+                                      check_distortion, integrate_twists, recording_to_demo, twists_from_poses,
+                                      undistort_depth)
+from arj.imitation.rec_lerobot import (ARJ_META, LEROBOT_MAPPING, LEROBOT_VERSION, export_lerobot, import_lerobot,
+                                       load_mapping, read_lerobot)
+from arj.io import atomic_write_json
 
 __all__ = ["RecordingError", "Recording", "ImportReport", "recording_to_demo", "read_folder", "read_rosbag",
-           "import_folder", "export_folder",
-           "import_rosbag", "export_rosbag", "FORMATS", "import_recording", "export_recording",
-           "DEFAULT_TOLERANCE", "DEPTH_MEDIAN_RANGE", "ROS_TOPICS", "FOLDER_FORMAT", "FOLDER_VERSION"]
+           "read_lerobot", "import_folder", "export_folder", "import_rosbag", "export_rosbag", "import_lerobot",
+           "export_lerobot", "FORMATS", "import_recording", "export_recording", "twists_from_poses",
+           "integrate_twists", "undistort_depth", "DEFAULT_TOLERANCE", "DEPTH_MEDIAN_RANGE", "ROS_TOPICS",
+           "ROS_FRAMES", "FOLDER_FORMAT", "FOLDER_VERSION", "LEROBOT_MAPPING", "LEROBOT_VERSION", "ARJ_META",
+           "load_mapping", "TWIST_SOURCES", "DISTORTION_MODELS"]
 
-DEFAULT_TOLERANCE = 0.005          # s: time-sync tolerance between a message and the pose / command it needs
-DEPTH_MEDIAN_RANGE = (0.02, 20.0)  # m: a scan whose median valid reading lies outside is in the wrong unit
 FOLDER_FORMAT = "arj.recording.folder"
 FOLDER_VERSION = 1
 ROS_TOPICS = {"depth": "/camera/depth/image_rect_raw", "info": "/camera/depth/camera_info",
@@ -58,256 +72,6 @@ ROS_TOPICS = {"depth": "/camera/depth/image_rect_raw", "info": "/camera/depth/ca
 ROS_FRAMES = {"world": "world", "camera": "camera_depth_optical_frame", "ee": "ee_link"}
 _NS = 1_000_000_000
 _EXPORT_T0_NS = 1_700_000_000 * _NS   # export: the recording's first stamp (an arbitrary fixed epoch)
-
-
-class RecordingError(FileFormatError):
-    """A recording (folder, bag) is missing something, inconsistent, or in a unit / encoding arj cannot read."""
-
-
-class Recording(NamedTuple):
-    """A recording in SI units before it becomes a ``Demo`` (times in s from the recording's first message).
-
-    frame_t: float64 [N]; depths: float32 [N, H, W] (m, 0 / NaN = no reading); T_world_cam: float64 [N, 4, 4]
-    camera(optical, OpenCV)-to-world, NaN where the frame has no pose within the tolerance; intrinsics;
-    ee_t: float64 [M] and T_world_ee: float64 [M, 4, 4] EE-to-world poses; twist_t: float64 [T] and twists:
-    float64 [T, 6] ``[vx, vy, vz (m/s), wx, wy, wz (rad/s)]`` in the EE frame; grip_t: float64 [G] and grip:
-    float64 [G] gripper command in [0, 1]. ``meta``: what the source stored of the demo (task, control_dt,
-    spec, gripper_box, object_threshold), possibly empty. ``source``: the file/folder name for messages."""
-
-    frame_t: np.ndarray
-    depths: np.ndarray
-    T_world_cam: np.ndarray
-    intrinsics: Intrinsics
-    ee_t: np.ndarray
-    T_world_ee: np.ndarray
-    twist_t: np.ndarray
-    twists: np.ndarray
-    grip_t: np.ndarray
-    grip: np.ndarray
-    meta: dict
-    source: str
-
-
-class ImportReport(NamedTuple):
-    """What an import kept: ``frames`` depth frames in the recording, ``scan_frames`` fused into h_demo,
-    ``dropped`` scan frames without a camera pose within the tolerance, ``steps`` interaction rows at
-    ``control_dt`` (s), ``interaction_start`` (s from the recording's first message)."""
-
-    frames: int
-    scan_frames: int
-    dropped: int
-    steps: int
-    control_dt: float
-    interaction_start: float
-
-
-# ------------------------------------------------------------------------------------------------ small helpers
-
-def _rot_to_quat(R: np.ndarray) -> np.ndarray:
-    """Rotation matrix [3, 3] -> unit quaternion (x, y, z, w), w >= 0."""
-    R = np.asarray(R, np.float64)
-    tr = np.trace(R)
-    if tr > 0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        q = np.array([(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, 0.25 * s])
-    else:
-        i = int(np.argmax(np.diag(R)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * math.sqrt(max(1.0 + R[i, i] - R[j, j] - R[k, k], 1e-300))
-        q = np.zeros(4)
-        q[i] = 0.25 * s
-        q[j] = (R[j, i] + R[i, j]) / s
-        q[k] = (R[k, i] + R[i, k]) / s
-        q[3] = (R[k, j] - R[j, k]) / s
-    q /= np.linalg.norm(q)
-    return -q if q[3] < 0 else q
-
-
-def _quat_to_rot(q: np.ndarray) -> np.ndarray:
-    x, y, z, w = q
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-
-
-def _pose(t: Sequence[float], q: Sequence[float], where: str) -> np.ndarray:
-    q = np.asarray(q, np.float64)
-    n = float(np.linalg.norm(q))
-    if not (np.all(np.isfinite(q)) and abs(n - 1.0) < 1e-3) or not np.all(np.isfinite(t)):
-        raise RecordingError(f"{where}: translation {list(t)} / quaternion {list(q)} (x, y, z, w): expected finite "
-                             "values and a unit quaternion")
-    T = np.eye(4)
-    T[:3, :3] = _quat_to_rot(q / n)
-    T[:3, 3] = t
-    return T
-
-
-def _increasing(t: np.ndarray, where: str) -> None:
-    bad = np.nonzero(np.diff(t) <= 0)[0]
-    if bad.size:
-        i = int(bad[0])
-        raise RecordingError(f"{where}: timestamps do not increase (message {i + 1} at {t[i + 1]:.6f} s after "
-                             f"message {i} at {t[i]:.6f} s): expected strictly increasing stamps")
-
-
-def _check_depth_unit(depths_m: np.ndarray, where: str, unit: str) -> None:
-    v = depths_m[np.isfinite(depths_m) & (depths_m > 0)]
-    if v.size == 0:
-        raise RecordingError(f"{where}: no valid depth reading in the scan (all 0 / NaN)")
-    med = float(np.median(v))
-    lo, hi = DEPTH_MEDIAN_RANGE
-    if not lo <= med <= hi:
-        hint = "millimetres read as metres?" if med > hi else "metres stored in a millimetre image?"
-        raise RecordingError(f"{where}: median depth reading {med:.4g} m with depth unit {unit!r}: expected "
-                             f"{lo} .. {hi} m ({hint})")
-
-
-def _hold(t_src: np.ndarray, grid: np.ndarray, tol: float, dt: float, where: str) -> np.ndarray:
-    """Index of the last sample stamped at or before each grid time (+ tol), zero-order hold; a grid time
-    with no such sample, or one older than dt + tol, is refused."""
-    idx = np.searchsorted(t_src, grid + tol, side="right") - 1
-    if np.any(idx < 0):
-        k = int(np.nonzero(idx < 0)[0][0])
-        raise RecordingError(f"{where}: no message at or before t = {grid[k]:.6f} s (interaction row {k}): "
-                             f"expected one within {tol} s")
-    age = grid - t_src[idx]
-    if np.any(age > dt + tol):
-        k = int(np.argmax(age))
-        raise RecordingError(f"{where}: gap of {age[k]:.4g} s before interaction row {k} (t = {grid[k]:.6f} s): "
-                             f"expected a message every control period ({dt} s, tolerance {tol} s)")
-    return idx
-
-
-def _spec_from(x, where: str) -> HeightmapSpec:
-    if isinstance(x, HeightmapSpec):
-        return x
-    if isinstance(x, dict):
-        keys = ("x_min", "x_max", "y_min", "y_max", "pixel_size", "z_max", "z_min")
-        missing = [k for k in keys if k not in x]
-        if missing:
-            raise RecordingError(f"{where}: heightmap spec lacks {missing}: expected the keys {list(keys)}")
-        x = [x[k] for k in keys]
-    try:
-        vals = [float(v) for v in x]
-        if len(vals) != 7:
-            raise ValueError(f"{len(vals)} numbers")
-        keys = ("x_min", "x_max", "y_min", "y_max", "pixel_size", "z_max", "z_min")
-        return HeightmapSpec(**dict(zip(keys, vals)))
-    except (TypeError, ValueError) as e:
-        raise RecordingError(f"{where}: heightmap spec {x!r}: expected x_min, x_max, y_min, y_max, pixel_size, "
-                             f"z_max, z_min in m ({e})") from e
-
-
-# --------------------------------------------------------------------------------------------- recording -> Demo
-
-def recording_to_demo(rec: Recording, *, spec: HeightmapSpec | None = None, task: str | None = None,
-                      control_dt: float | None = None, interaction_start: float | None = None,
-                      scan_frames: int | None = None, tolerance: float = DEFAULT_TOLERANCE, gripper_box=None,
-                      object_threshold: float | None = None) -> tuple[Demo, ImportReport]:
-    """Split, sync, resample and check a ``Recording`` (module docstring, steps 1-5); returns (demo, report).
-
-    spec / task / control_dt / gripper_box / object_threshold: None = what the recording stored (``rec.meta``;
-    control_dt else the median twist period); spec and task must come from one of the two.
-    interaction_start: s from the recording's first message (None: the first twist); scan_frames: use the
-    first N depth frames as the scan (at most one of the two split options). tolerance: s (> 0)."""
-    src = rec.source
-    if not (isinstance(tolerance, (int, float)) and 0 < tolerance < 1):
-        raise RecordingError(f"{src}: tolerance={tolerance!r}: expected seconds in (0, 1)")
-    if interaction_start is not None and scan_frames is not None:
-        raise RecordingError(f"{src}: interaction_start and scan_frames are both given: expected at most one")
-    meta = rec.meta or {}
-    task = task if task is not None else meta.get("task")
-    if not isinstance(task, str) or not task:
-        raise RecordingError(f"{src}: no task: pass task= (e.g. 'reach' or the object's name)")
-    spec_src = spec if spec is not None else meta.get("spec")
-    if spec_src is None:
-        raise RecordingError(f"{src}: no heightmap spec: pass spec= (x_min, x_max, y_min, y_max, pixel_size, "
-                             "z_max, z_min in m)")
-    spec = _spec_from(spec_src, f"{src}: spec")
-    if gripper_box is None:
-        gripper_box = meta.get("gripper_box")
-    if object_threshold is None:
-        object_threshold = meta.get("object_threshold", DEFAULT_OBJECT_THRESHOLD)
-
-    for name, t in (("depth frames", rec.frame_t), ("end-effector poses", rec.ee_t), ("twists", rec.twist_t),
-                    ("gripper commands", rec.grip_t)):
-        if t.size == 0:
-            raise RecordingError(f"{src}: no {name} in the recording")
-        _increasing(t, f"{src}: {name}")
-    # 1. the split
-    if scan_frames is not None:
-        if not (isinstance(scan_frames, int) and 1 <= scan_frames <= rec.frame_t.size):
-            raise RecordingError(f"{src}: scan_frames={scan_frames!r}: expected 1..{rec.frame_t.size} depth frames")
-        in_scan = np.arange(rec.frame_t.size) < scan_frames
-        t0 = rec.twist_t[0] if interaction_start is None else float(interaction_start)
-    else:
-        t0 = rec.twist_t[0] if interaction_start is None else float(interaction_start)
-        in_scan = rec.frame_t < t0
-    if not in_scan.any():
-        raise RecordingError(f"{src}: empty scan segment: no depth frame before the interaction start "
-                             f"{t0:.6f} s (first frame at {rec.frame_t[0]:.6f} s)")
-    # 2. frames with a pose
-    posed = in_scan & np.all(np.isfinite(rec.T_world_cam.reshape(len(rec.frame_t), -1)), axis=1)
-    n_scan, n_kept = int(in_scan.sum()), int(posed.sum())
-    if n_kept == 0:
-        raise RecordingError(f"{src}: all {n_scan} scan frames lack a camera pose within {tolerance} s")
-    depths = rec.depths[posed]
-    # 3. the start pose
-    j = int(np.argmin(np.abs(rec.ee_t - t0)))
-    if abs(rec.ee_t[j] - t0) > tolerance:
-        raise RecordingError(f"{src}: no end-effector pose within {tolerance} s of the interaction start {t0:.6f} s "
-                             f"(nearest at {rec.ee_t[j]:.6f} s)")
-    X_start = rec.T_world_ee[j]
-    # 4. the interaction, resampled by zero-order hold
-    keep = rec.twist_t >= t0 - tolerance
-    tw_t, tw = rec.twist_t[keep], rec.twists[keep]
-    if tw_t.size == 0:
-        raise RecordingError(f"{src}: empty interaction segment: no twist at or after {t0:.6f} s")
-    if control_dt is None:
-        control_dt = meta.get("control_dt")
-    if control_dt is None:
-        if tw_t.size < 2:
-            raise RecordingError(f"{src}: one twist message: pass control_dt= (s)")
-        control_dt = float(np.median(np.diff(tw_t)))
-    control_dt = float(control_dt)
-    if not 0 < control_dt <= 1:
-        raise RecordingError(f"{src}: control_dt={control_dt!r}: expected seconds in (0, 1]")
-    steps = int(math.floor((tw_t[-1] - t0) / control_dt + 0.5)) + 1
-    grid = t0 + control_dt * np.arange(steps)
-    it = _hold(tw_t, grid, tolerance, control_dt, f"{src}: twists")
-    ig = _hold(rec.grip_t, grid, tolerance, math.inf, f"{src}: gripper commands")  # sparse commands hold
-    actions = np.concatenate([tw[it], rec.grip[ig][:, None]], axis=1)
-    # 5. the demo, checked by the format
-    try:
-        demo = make_demo(task, depths, rec.T_world_cam[posed], rec.intrinsics, spec, X_start, actions, control_dt,
-                         gripper_box=gripper_box, object_threshold=float(object_threshold))
-    except FileFormatError:
-        raise
-    except ValueError as e:
-        raise RecordingError(f"{src}: {e}") from e
-    return demo, ImportReport(int(rec.frame_t.size), n_kept, n_scan - n_kept, steps, control_dt, float(t0))
-
-
-def _demo_meta(demo: Demo) -> dict:
-    s = demo.spec
-    return {"task": demo.task, "control_dt": float(demo.control_dt),
-            "spec": {"x_min": s.x_min, "x_max": s.x_max, "y_min": s.y_min, "y_max": s.y_max,
-                     "pixel_size": s.pixel_size, "z_max": s.z_max, "z_min": s.z_min},
-            "gripper_box": np.asarray(demo.gripper_box, np.float64).tolist(),
-            "object_threshold": float(demo.object_threshold)}
-
-
-def _depth_mm(d: np.ndarray) -> np.ndarray:
-    """float32 m -> uint16 mm (rounded; 0 / NaN / inf / beyond 65.535 m -> 0 = no reading)."""
-    d = np.asarray(d, np.float64)
-    ok = np.isfinite(d) & (d > 0) & (d * 1000.0 < 65535.5)
-    return np.where(ok, np.round(np.where(ok, d, 0.0) * 1000.0), 0).astype(np.uint16)
-
-
-def _export_times(demo: Demo, frame_period: float) -> tuple[np.ndarray, float]:
-    n = demo.depths.shape[0]
-    t_frames = frame_period * np.arange(n)
-    return t_frames, float(t_frames[-1] + frame_period)
 
 
 # ------------------------------------------------------------------------------------------------- image folder
@@ -342,25 +106,6 @@ def export_folder(demo: Demo, out: str | Path, *, frame_period: float = 0.1) -> 
            "interaction": inter, **_demo_meta(demo)}
     atomic_write_json(out / "recording.json", doc)
     return out
-
-
-def _field(obj, key: str, where: str, kind=None):
-    if not isinstance(obj, dict) or key not in obj:
-        raise RecordingError(f"{where}: missing field {key!r}")
-    v = obj[key]
-    if kind is not None and (not isinstance(v, kind) or isinstance(v, bool)):
-        raise RecordingError(f"{where}.{key} is {type(v).__name__} {str(v)[:60]}: expected {kind.__name__ if isinstance(kind, type) else 'a number'}")
-    return v
-
-
-def _matrix(x, where: str) -> np.ndarray:
-    try:
-        T = np.asarray(x, np.float64)
-    except (TypeError, ValueError) as e:
-        raise RecordingError(f"{where}: not a 4x4 matrix of numbers") from e
-    if T.shape != (4, 4):
-        raise RecordingError(f"{where}: shape {T.shape}, expected a 4x4 pose matrix")
-    return T
 
 
 def read_folder(path: str | Path) -> Recording:
@@ -456,14 +201,17 @@ def _stamp(ts, ns: int):
 
 
 def export_rosbag(demo: Demo, out: str | Path, *, storage: str = "mcap", depth_encoding: str = "16UC1",
-                  frame_period: float = 0.1, topics: dict | None = None, frames: dict | None = None) -> Path:
+                  frame_period: float = 0.1, topics: dict | None = None, frames: dict | None = None,
+                  twist_topic: bool = True) -> Path:
     """Write ``demo`` as a ROS 2 bag (``storage`` 'mcap' or 'sqlite3') with the messages a RealSense + arm
     driver publishes: depth (``depth_encoding`` '16UC1' = uint16 mm as a RealSense, rounded to the millimetre;
     '32FC1' = float32 m, lossless) and CameraInfo per scan frame, ``/tf`` world -> camera optical frame
-    per frame and world -> EE at the interaction start, one TwistStamped (EE frame) and one Float32 gripper
-    command per control period, plus the demo's spec / task / gripper box as JSON on ``/arj/demo_meta``
-    (``std_msgs/String``). Stamps start at 1.7e9 s; ``topics`` / ``frames`` override ``ROS_TOPICS`` /
-    ``ROS_FRAMES``. ``out`` (the bag folder) must not exist. Returns it."""
+    per frame and world -> EE at the start of every control period and after the last one (the commanded
+    path ``integrate_twists``, from ``X_demo_start``), one TwistStamped (EE frame; none with ``twist_topic``
+    False: an arm driver that publishes poses only) and one Float32 gripper command per control period, plus
+    the demo's spec / task / gripper box / control_dt as JSON on ``/arj/demo_meta`` (``std_msgs/String``).
+    Stamps start at 1.7e9 s; ``topics`` / ``frames`` override ``ROS_TOPICS`` / ``ROS_FRAMES``. ``out`` (the
+    bag folder) must not exist. Returns it."""
     Reader, Writer, StoragePlugin, ts = _rosbags()
     plugins = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
     if storage not in plugins:
@@ -497,7 +245,7 @@ def export_rosbag(demo: Demo, out: str | Path, *, storage: str = "mcap", depth_e
         c = {n: w.add_connection(tp[n], m, typestore=ts) for n, m in (
             ("depth", "sensor_msgs/msg/Image"), ("info", "sensor_msgs/msg/CameraInfo"),
             ("twist", "geometry_msgs/msg/TwistStamped"), ("gripper", "std_msgs/msg/Float32"),
-            ("meta", "std_msgs/msg/String"))}
+            ("meta", "std_msgs/msg/String")) if twist_topic or n != "twist"}
         c["tf"] = w.add_connection("/tf", "tf2_msgs/msg/TFMessage", typestore=ts)
         put = lambda name, msg, stamp: w.write(c[name], stamp, ts.serialize_cdr(msg, msg.__msgtype__))  # noqa: E731
         put("meta", Str(data=json.dumps(_demo_meta(demo))), ns(0.0))
@@ -512,14 +260,17 @@ def export_rosbag(demo: Demo, out: str | Path, *, storage: str = "mcap", depth_e
                              roi=Roi(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)), s)
             put("depth", Image(header=hdr, height=k.height, width=k.width, encoding=depth_encoding, is_bigendian=0,
                                step=img.itemsize * k.width, data=img.view(np.uint8).ravel()), s)
-        s0 = ns(t0)
-        put("tf", tf_msg(fr["world"], fr["ee"], demo.X_demo_start, s0), s0)
         a = np.asarray(demo.actions, np.float64)
-        for r in range(a.shape[0]):
+        path = integrate_twists(demo.X_demo_start, a, demo.control_dt)
+        for r in range(a.shape[0] + 1):
             s = ns(t0 + r * demo.control_dt)
-            put("twist", TwS(header=Header(stamp=_stamp(ts, s), frame_id=fr["ee"]),
-                             twist=Tw(linear=V3(x=a[r, 0], y=a[r, 1], z=a[r, 2]),
-                                      angular=V3(x=a[r, 3], y=a[r, 4], z=a[r, 5]))), s)
+            put("tf", tf_msg(fr["world"], fr["ee"], path[r], s), s)
+            if r == a.shape[0]:
+                break
+            if twist_topic:
+                put("twist", TwS(header=Header(stamp=_stamp(ts, s), frame_id=fr["ee"]),
+                                 twist=Tw(linear=V3(x=a[r, 0], y=a[r, 1], z=a[r, 2]),
+                                          angular=V3(x=a[r, 3], y=a[r, 4], z=a[r, 5]))), s)
             put("gripper", F32(data=float(a[r, 6])), s)
     return out
 
@@ -584,12 +335,18 @@ class _TfTree:
 
 
 def read_rosbag(path: str | Path, *, topics: dict | None = None, frames: dict | None = None,
-                tolerance: float = DEFAULT_TOLERANCE) -> Recording:
+                tolerance: float = DEFAULT_TOLERANCE, twist: str | None = None) -> Recording:
     """Read a ROS 2 bag folder (or its .mcap / .db3 file's folder) into a ``Recording``, checked.
 
     topics: overrides of ``ROS_TOPICS`` (depth, info, twist, gripper; meta is optional); frames: overrides of
     ``ROS_FRAMES`` (world, camera = the depth optical frame, ee). Times: header stamps (the gripper's
-    Float32 has none: its bag record time). ``tolerance`` (s): a depth frame needs the camera chain within it."""
+    Float32 has none: its bag record time). ``tolerance`` (s): a depth frame needs the camera chain within it.
+    twist: ``'topic'`` requires the twist topic, ``'poses'`` ignores it, None reads it when the bag has it
+    (``Recording.twists`` is then empty without it). A CameraInfo with nonzero distortion (``DISTORTION_MODELS``)
+    has its depth images undistorted (``undistort_depth``) onto the pinhole camera P (K where P is unset); the
+    ``Recording``'s intrinsics are then P's."""
+    if twist not in (None, *TWIST_SOURCES):
+        raise RecordingError(f"{path}: twist={twist!r}: expected 'topic', 'poses' or None")
     Reader, _, _, ts = _rosbags()
     tp, fr = {**ROS_TOPICS, **(topics or {})}, {**ROS_FRAMES, **(frames or {})}
     path = Path(path)
@@ -608,6 +365,8 @@ def read_rosbag(path: str | Path, *, topics: dict | None = None, frames: dict | 
         expect = {"depth": ("sensor_msgs/msg/Image",), "info": ("sensor_msgs/msg/CameraInfo",),
                   "twist": ("geometry_msgs/msg/TwistStamped",), "gripper": ("std_msgs/msg/Float32",
                                                                             "std_msgs/msg/Float64")}
+        if twist == "poses" or (twist is None and tp["twist"] not in by_topic):
+            del expect["twist"]                       # twists from the EE poses (recording_to_demo)
         for key, types in expect.items():
             c = by_topic.get(tp[key])
             if c is None:
@@ -642,7 +401,7 @@ def read_rosbag(path: str | Path, *, topics: dict | None = None, frames: dict | 
                 elif k != info:
                     raise RecordingError(f"{src}: topic {topic!r}: the intrinsics change during the recording "
                                          f"({info} then {k}): expected one camera calibration")
-            elif topic == tp["twist"]:
+            elif topic == tp["twist"] and "twist" in expect:
                 fid = msg.header.frame_id.lstrip("/")
                 if fid != fr["ee"]:
                     raise RecordingError(f"{src}: topic {topic!r}: twist in frame {fid!r}: expected the end-effector "
@@ -666,11 +425,15 @@ def read_rosbag(path: str | Path, *, topics: dict | None = None, frames: dict | 
         raise RecordingError(f"{src}: topic {tp['info']!r} holds no message")
     encs = {e for _, e in depth_imgs}
     shapes = {im.shape for im, _ in depth_imgs}
-    if shapes != {(info.height, info.width)}:
+    size = (info.intrinsics.height, info.intrinsics.width)
+    if shapes != {size}:
         raise RecordingError(f"{src}: topic {tp['depth']!r}: images of {sorted(shapes)} pixels, the camera info "
-                             f"says {info.height}x{info.width} (rows x cols)")
+                             f"says {size[0]}x{size[1]} (rows x cols)")
     depths = np.stack([im for im, _ in depth_imgs]).astype(np.float32)
     _check_depth_unit(depths, f"{src}: topic {tp['depth']!r}", "mm (16UC1)" if encs == {"16UC1"} else "m (32FC1)")
+    if info.D:
+        depths = undistort_depth(depths, info.K, info.D, info.model, new_K=info.new_K,
+                                 where=f"{src}: topic {tp['info']!r}")
     tree.finish()
     tol_ns = int(round(tolerance * _NS))
     tree.chain(fr["world"], fr["camera"])  # structural errors once, before the per-frame lookups
@@ -680,7 +443,7 @@ def read_rosbag(path: str | Path, *, topics: dict | None = None, frames: dict | 
     ee_ns = ee_ns or [first_ns]  # a fully static chain: one pose, at the recording's start
     ee_poses = [(s, T) for s in ee_ns if (T := tree.lookup(fr["world"], fr["ee"], s, tol_ns)) is not None]
     rel = lambda x: (np.asarray(x, np.int64) - first_ns) / _NS  # noqa: E731
-    return Recording(rel(depth_ns), depths, T_cam, info, rel([s for s, _ in ee_poses]),
+    return Recording(rel(depth_ns), depths, T_cam, info.intrinsics, rel([s for s, _ in ee_poses]),
                      np.array([T for _, T in ee_poses]).reshape(-1, 4, 4), rel(twist_ns),
                      np.array(twists, np.float64).reshape(-1, 6), rel(grip_ns), np.array(grips, np.float64),
                      meta, src)
@@ -708,38 +471,64 @@ def _decode_depth(msg, where: str):
     return (img.astype(np.float64) * 1e-3).astype(np.float32), "16UC1"   # the float32 nearest mm / 1000
 
 
-def _camera_info(msg, where: str) -> Intrinsics:
-    d = np.asarray(msg.d, np.float64)
-    if d.size and np.any(d != 0):
-        raise RecordingError(f"{where}: distortion_model {msg.distortion_model!r} with d = {d.tolist()}: arj "
-                             "handles rectified pinhole depth only (record image_rect_raw or undistort first)")
-    k = np.asarray(msg.k, np.float64)
-    if k.size != 9 or not (k[0] > 0 and k[4] > 0) or not (msg.width > 0 and msg.height > 0):
+class _Calibration(NamedTuple):
+    """A CameraInfo: ``intrinsics`` of the depth images arj gets (after undistortion), the lens ``model``, its
+    coefficients ``D`` (empty: none, or all zero), ``K`` and the pinhole camera ``new_K`` undistorted onto."""
+
+    intrinsics: Intrinsics
+    model: str
+    D: tuple
+    K: tuple
+    new_K: tuple
+
+
+def _camera_info(msg, where: str) -> _Calibration:
+    d = np.asarray(msg.d, np.float64).ravel()
+    k = np.asarray(msg.k, np.float64).ravel()
+    if k.size != 9 or not (k[0] > 0 and k[4] > 0) or not (msg.width > 0 and msg.height > 0) \
+            or not np.all(np.isfinite(k)):
         raise RecordingError(f"{where}: K = {k.tolist()}, {msg.width}x{msg.height}: expected fx, fy > 0 and a size")
-    return Intrinsics(float(k[0]), float(k[4]), float(k[2]), float(k[5]), int(msg.width), int(msg.height))
+    model, size = str(msg.distortion_model), (int(msg.width), int(msg.height))
+    if not (d.size and np.any(d != 0)):
+        return _Calibration(Intrinsics(float(k[0]), float(k[4]), float(k[2]), float(k[5]), *size), model, (),
+                            tuple(k), tuple(k))
+    check_distortion(model, d, where)
+    r = np.asarray(msg.r, np.float64).ravel()
+    if r.size == 9 and np.any(r != 0) and not np.allclose(r.reshape(3, 3), np.eye(3), atol=1e-9):
+        raise RecordingError(f"{where}: rectification rotation R = {r.tolist()}: expected the identity (a "
+                             "stereo-rectified frame is not the depth camera's optical frame on /tf)")
+    p = np.asarray(msg.p, np.float64).ravel()
+    new_k = (np.array([p[0], p[1], p[2], p[4], p[5], p[6], 0.0, 0.0, 1.0]) if p.size == 12 and p[0] > 0 and p[5] > 0
+             and np.all(np.isfinite(p)) else k)
+    return _Calibration(Intrinsics(float(new_k[0]), float(new_k[4]), float(new_k[2]), float(new_k[5]), *size),
+                        model, tuple(d), tuple(k), tuple(new_k))
 
 
 def import_rosbag(path: str | Path, *, topics: dict | None = None, frames: dict | None = None,
-                  tolerance: float = DEFAULT_TOLERANCE, **options) -> tuple[Demo, ImportReport]:
-    """A ROS 2 bag -> ``(Demo, ImportReport)``: ``read_rosbag`` then ``recording_to_demo(**options)``."""
-    return recording_to_demo(read_rosbag(path, topics=topics, frames=frames, tolerance=tolerance),
-                             tolerance=tolerance, **options)
+                  tolerance: float = DEFAULT_TOLERANCE, twist: str | None = None,
+                  **options) -> tuple[Demo, ImportReport]:
+    """A ROS 2 bag -> ``(Demo, ImportReport)``: ``read_rosbag`` then ``recording_to_demo(**options)``.
+    twist: ``'topic'`` (the TwistStamped topic, required), ``'poses'`` (differentiate the world -> EE tf at the
+    control period), None (the topic when the bag has it, else the poses; ``ImportReport.twist`` says which)."""
+    return recording_to_demo(read_rosbag(path, topics=topics, frames=frames, tolerance=tolerance, twist=twist),
+                             tolerance=tolerance, twist=twist, **options)
 
 
 # --------------------------------------------------------------------------------------------------- dispatch
 
-FORMATS = {"folder": (import_folder, export_folder), "rosbag": (import_rosbag, export_rosbag)}
+FORMATS = {"folder": (import_folder, export_folder), "rosbag": (import_rosbag, export_rosbag),
+           "lerobot": (import_lerobot, export_lerobot)}
 
 
 def import_recording(fmt: str, src: str | Path, **options) -> tuple[Demo, ImportReport]:
-    """``FORMATS[fmt]``'s importer (``'folder'``, ``'rosbag'``)."""
+    """``FORMATS[fmt]``'s importer (``'folder'``, ``'rosbag'``, ``'lerobot'``)."""
     if fmt not in FORMATS:
         raise ValueError(f"format {fmt!r}: expected one of {sorted(FORMATS)}")
     return FORMATS[fmt][0](src, **options)
 
 
 def export_recording(fmt: str, demo: Demo, out: str | Path, **options) -> Path:
-    """``FORMATS[fmt]``'s exporter (``'folder'``, ``'rosbag'``)."""
+    """``FORMATS[fmt]``'s exporter (``'folder'``, ``'rosbag'``, ``'lerobot'``)."""
     if fmt not in FORMATS:
         raise ValueError(f"format {fmt!r}: expected one of {sorted(FORMATS)}")
     return FORMATS[fmt][1](demo, out, **options)

@@ -2,7 +2,8 @@
 
 Modules: ``objects`` (MjSpec object builders + metadata), ``scene`` (scene construction, live-scene
 sampling), ``gripper`` (gripper model, kinematic pose setter, velocity / pose-target control),
-``physics`` (batched stepping helpers), ``tasks`` (success checks), ``scan`` (scripted scan, ground-truth
+``physics`` (batched stepping helpers), ``clutter`` (distractor objects and their placement), ``tasks``
+(success checks), ``scan`` (scripted scan, ground-truth
 orthographic render), ``camera`` (batched pure-JAX depth camera).
 
 The first import, ``arj.sim._mjx``, imports MJX without the "Failed to import warp" / "Failed to import
@@ -17,7 +18,9 @@ from arj.sim.gripper import (GripperConfig, GripperInfo, camera_pose, check_acti
                              integrate_twists, move_to_pose, rollout, se3_exp, set_gripper_pose, step, step_to_pose)
 from arj.sim.scene import (START_HEIGHT, Scene, SceneInfo, default_workspace, heightmap_spec, live_data,
                            make_scene, object_pose, object_T, render_mask, reset, sample_distractor_poses,
-                           sample_live_poses, set_distractor_poses, set_object_pose, check_object_names)
+                           sample_live_poses, set_distractor_poses, set_object_pose, check_object_names,
+                           check_distractor_poses)
+from arj.sim.clutter import PARK, ClutterConfig, clutter_kinds, footprint_gap, is_parked, parked_poses, sample_clutter
 from arj.sim.tasks import (ReachError, button_depression, button_pressed, drawer_opened, drawer_opening,
                            gripper_closed, mug_lifted,
                            reach_error, reach_reference, task_success)
@@ -35,6 +38,8 @@ __all__ = [
     "START_HEIGHT", "Scene", "SceneInfo", "default_workspace", "heightmap_spec", "live_data", "make_scene",
     "object_pose", "object_T", "render_mask", "reset", "sample_distractor_poses", "sample_live_poses",
     "set_distractor_poses", "set_object_pose",
+    "check_distractor_poses", "PARK", "ClutterConfig", "clutter_kinds", "footprint_gap", "is_parked", "parked_poses",
+    "sample_clutter",
     "ReachError", "button_depression", "button_pressed", "drawer_opened", "drawer_opening", "gripper_closed",
     "mug_lifted",
     "reach_error", "reach_reference", "task_success",

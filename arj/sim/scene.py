@@ -32,6 +32,7 @@ from mujoco import mjx
 
 from arj.geometry import HeightmapSpec, yaw_of
 from arj.sim import gripper as _gr
+from arj.sim.clutter import PARK, add_clutter
 from arj.sim.catalog import add_object, check_name as _check_name, object_info, object_label
 from arj.sim.objects import (BIT_TABLE, DEFAULT_WORKSPACE, GROUP_DISTRACTOR, GROUP_GRIPPER, GROUP_TABLE, OBJECT_NAME_HELP,
                              REACH_OBJECTS, ObjectInfo, add_distractors, add_material)
@@ -39,7 +40,7 @@ from arj.sim.objects import (BIT_TABLE, DEFAULT_WORKSPACE, GROUP_DISTRACTOR, GRO
 __all__ = ["Scene", "SceneInfo", "SceneIds", "make_scene", "default_workspace", "set_object_pose", "object_pose",
            "object_T", "reset", "live_data", "sample_live_poses", "heightmap_spec", "set_distractor_poses",
            "sample_distractor_poses", "placed_extents", "check_object_names", "hold_root", "root_qpos", "START_HEIGHT", "render_mask",
-           "joint_qpos"]
+           "joint_qpos", "check_distractor_poses"]
 
 START_HEIGHT = 0.5  # m, TCP height at the start of the interaction (thesis 5.2.1)
 TABLE_RGBA = (0.33, 0.55, 0.35, 1.0)
@@ -145,7 +146,7 @@ def _quat_z(yaw):
 
 def make_scene(object_name: str, workspace: float | None = None, pose=(0.0, 0.0, 0.0), *,
                gripper: _gr.GripperConfig = _gr.GripperConfig(), n_distractors: int = 0, distractor_seed: int = 0,
-               solver_iterations: int = 20) -> Scene:
+               distractors: int = 0, target_copy: bool = False, solver_iterations: int = 20) -> Scene:
     """Build the table-top scene of ``object_name`` (one of ``OBJECT_NAMES`` / ``EXTRA_OBJECTS``, or a mesh
     file path with options, ``arj.sim.mesh_objects``: ``make_scene("models/drill.obj?size=0.18")``).
 
@@ -155,8 +156,13 @@ def make_scene(object_name: str, workspace: float | None = None, pose=(0.0, 0.0,
       pose: (x, y, yaw) of the object in the demo scene (m, m, rad); default the centre with yaw 0.
       gripper: ``GripperConfig`` (camera size / field of view, control period, gains; ``ring=True`` for the
         ring-on-peg task).
-      n_distractors, distractor_seed: add that many random distractor bodies (parked below the table until
-        ``set_distractor_poses``).
+      n_distractors, distractor_seed: add that many small random distractor bodies (spheres, boxes, capsules of
+        1-4 cm; parked below the table until ``set_distractor_poses``).
+      distractors: add that many clutter distractors (``arj.sim.clutter``: blocks the target's size, objects of
+        the library, boxes; sizes drawn from ``distractor_seed``), parked far off the table until posed
+        (``live_data(..., distractor_poses)``, ``arj.sim.clutter.sample_clutter``); one model serves 0..N.
+        They follow the ``n_distractors`` ones in ``info.distractors``.
+      target_copy: add one more clutter distractor, last: an identical copy of the target.
       solver_iterations: MuJoCo constraint solver iterations.
     Returns: a ``Scene``. ValueError for an unknown object, a workspace too small for the object at ``pose``
     or an object outside the workspace; ``MeshFileError`` (a ValueError naming the file) for an unusable mesh
@@ -187,6 +193,7 @@ def make_scene(object_name: str, workspace: float | None = None, pose=(0.0, 0.0,
                             contype=BIT_TABLE, conaffinity=0, friction=[1.0, 0.005, 0.0001])
     obj = add_object(spec, object_name)
     dis = add_distractors(spec, n_distractors, distractor_seed)
+    dis = dis + add_clutter(spec, object_name, distractors, seed=distractor_seed, target_copy=target_copy)
     ginfo = _gr.add_gripper(spec, gripper)
     try:
         m = spec.compile()
@@ -342,13 +349,39 @@ def _live(scene, poses):
     return jax.vmap(lambda p: _reset(scene, scene.data0, p))(poses)
 
 
-def live_data(scene: Scene, poses):
+@partial(jax.jit, static_argnums=0)
+def _live_cluttered(scene, poses, distractor_poses):
+    def one(p, dp):
+        return _reset(scene, set_distractor_poses(scene, scene.data0, dp), p)
+
+    return jax.vmap(one)(poses, distractor_poses)
+
+
+def check_distractor_poses(scene: Scene, distractor_poses, n: int):
+    """``distractor_poses`` as float32[n, N, 3] (N = ``len(scene.info.distractors)``); ValueError naming the
+    argument for a wrong shape or non-finite values (a parked distractor is at x = y = ``PARK``, finite)."""
+    nd = len(scene.info.distractors)
+    dp = jnp.asarray(distractor_poses, jnp.float32)
+    if dp.shape != (n, nd, 3):
+        raise ValueError(f"distractor_poses.shape={tuple(dp.shape)}: expected ({n}, {nd}, 3) = (x, y, yaw) per "
+                         f"scene and distractor (the scene has {nd} distractors)")
+    if not bool(jnp.all(jnp.isfinite(dp))):
+        raise ValueError("distractor_poses holds NaN/inf: expected finite (x, y, yaw) in m, m, rad (park a "
+                         f"distractor at x = y = {PARK:g})")
+    return dp
+
+
+def live_data(scene: Scene, poses, distractor_poses=None):
     """Batched ``mjx.Data`` [n] of ``n`` live scenes: object at ``poses[k]`` (float[n, 3], e.g. from
-    ``sample_live_poses``), gripper at the start pose. One model for all (see the module docstring)."""
+    ``sample_live_poses``), gripper at the start pose, and the scene's distractors at ``distractor_poses[k]``
+    (float[n, N, 3] = (x, y, yaw) per distractor, e.g. from ``arj.sim.clutter.sample_clutter``; None = every
+    distractor where ``data0`` has it: parked). One model for all (see the module docstring)."""
     poses = jnp.asarray(poses, jnp.float32)
     if poses.ndim != 2 or poses.shape[1] != 3:
         raise ValueError(f"poses.shape={tuple(poses.shape)}: expected (n, 3) = (x, y, yaw) per scene")
-    return _live(scene, poses)
+    if distractor_poses is None:
+        return _live(scene, poses)
+    return _live_cluttered(scene, poses, check_distractor_poses(scene, distractor_poses, poses.shape[0]))
 
 
 def sample_live_poses(key, n: int, object_name: str, workspace: float | None = None,

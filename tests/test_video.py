@@ -1,0 +1,170 @@
+"""Videos of the live phase (``video = true``; arj.experiments._video): the MP4 opens with OpenCV and holds the
+expected frames and size, the map fills up during the exploration, the gripper moves during the replay, a
+refused scene's column shows REFUSED and holds still, the replay's trajectory ends where the live phase's replay
+did, and a study run with the video off writes no file and the same results as with it on. Small on purpose:
+a 64 x 36 wrist camera, 4 mm cells, 2 scenes, 64 x 36 tiles."""
+import dataclasses
+import json
+
+import cv2
+import jax
+import numpy as np
+import pytest
+
+from arj import sim
+from arj.config import ConfigError, load_config
+from arj.experiments import _video
+from arj.imitation.live import LiveConfig, align_and_repeat, record_demo, replay_trajectory
+
+CAM = sim.GripperConfig(width=64, height=36)
+LIVE = LiveConfig(pixel_size=0.004)
+TILE = (64, 36)
+STRIDE = 6
+# scene 0 acts; scene 1 sticks out of the map and is refused (as in tests/test_imitation.py)
+POSES = np.array([[0.05, -0.04, 0.3], [0.27, 0.0, 0.2]], np.float32)
+
+
+@pytest.fixture(scope="module")
+def live():
+    scene = sim.make_scene("mug", gripper=CAM)
+    demo, _ = record_demo(scene, "reach", LIVE)
+    r = align_and_repeat(scene, demo, POSES, "reach", LIVE)
+    assert not r.refused[0] and r.refused[1], r.refused
+    vf = _video.live_video_frames(scene, demo, r, "reach", LIVE, (0, 1), tile=TILE, stride=STRIDE)
+    frames = list(vf.frames)
+    return scene, demo, r, vf, frames
+
+
+def _col(frame, v, tile=TILE):
+    """Column v of a composed frame: (header, external, wrist, map) as arrays."""
+    x0 = v * (tile[0] + _video.GAP)
+    c = frame[:, x0:x0 + tile[0]].astype(np.int32)
+    head = c.shape[0] - 3 * tile[1]
+    t = tile[1]
+    return c[:head], c[head:head + t], c[head + t:head + 2 * t], c[head + 2 * t:]
+
+
+def _diff(a, b):
+    return float(np.abs(a.astype(np.float64) - b.astype(np.float64)).mean())
+
+
+def test_frames_count_size_and_content(live, tmp_path):
+    scene, demo, r, vf, frames = live
+    # the timeline: one frame per fused frame of the longer exploration, then every STRIDE-th control period of
+    # the move and the replay, the last state included
+    E = int(r.frames_used.max())
+    S = LIVE.move_steps + demo.actions.shape[0]
+    n_replay = len(range(0, S + 1, STRIDE)) + (S % STRIDE != 0)
+    assert vf.explore_frames == E and vf.count == E + n_replay == len(frames)
+    np.testing.assert_array_equal(vf.frames_used, r.frames_used)
+    W, H = vf.size
+    assert W == 2 * TILE[0] + _video.GAP and H > 3 * TILE[1]
+    assert all(f.shape == (H, W, 3) and f.dtype == np.uint8 for f in frames)
+
+    # the map of the acting scene fills up during the exploration: later maps differ from the first, and the
+    # number of seen (not dark grey) map pixels grows
+    maps = [_col(f, 0)[3] for f in frames[:E]]
+    grey = [(np.abs(m - 60).max(-1) == 0).sum() for m in maps]
+    assert grey[-1] < grey[0] and _diff(maps[0], maps[E - 1]) > 5.0
+    # ... and the gripper moves in the external view between the start of the move and the end of the replay
+    assert _diff(_col(frames[E], 0)[1], _col(frames[-1], 0)[1]) > 1.0
+    assert _diff(_col(frames[E], 0)[2], _col(frames[-1], 0)[2]) > 5.0   # the wrist camera sees the mug close up
+
+    # the refused scene holds still from the refusal on (pixel for pixel), with REFUSED written in red on it
+    held = [_col(f, 1) for f in frames[vf.refusal_frame:]]
+    for c in held[1:]:
+        for a, b in zip(c, held[0]):
+            np.testing.assert_array_equal(a, b)
+
+    def red(ext):
+        return int(((ext[..., 2] > 180) & (ext[..., 1] < 90) & (ext[..., 0] < 90)).sum())   # BGR
+    assert red(held[0][1]) > red(_col(frames[E - 1], 1)[1]) + 20
+
+    # the MP4: OpenCV opens it and reads the same number of frames of the same size
+    path = tmp_path / "v.mp4"
+    n = _video.write_video(path, iter(frames), vf.size, fps=12, count=vf.count, progress=False)
+    assert n == vf.count and path.stat().st_size > 1000
+    assert not list(tmp_path.glob(".*tmp*"))          # the temporary file is gone
+    cap = cv2.VideoCapture(str(path))
+    assert cap.isOpened()
+    assert int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)) == W and int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)) == H
+    decoded = []
+    while True:
+        ok, f = cap.read()
+        if not ok:
+            break
+        decoded.append(f)
+    cap.release()
+    assert len(decoded) == vf.count
+    # lossy, but close to what was written, and the refused column still (nearly) holds still
+    assert max(_diff(a, b) for a, b in zip(decoded, frames)) < 12.0
+    still = [_diff(_col(f, 1)[1], _col(decoded[E], 1)[1]) for f in decoded[E:]]
+    moving = _diff(_col(decoded[E], 0)[1], _col(decoded[-1], 0)[1])
+    assert max(still) < moving
+
+
+def test_replay_trajectory_ends_where_the_live_replay_did(live):
+    scene, demo, r, vf, _ = live
+    data = sim.live_data(scene, POSES)
+    T_start = np.asarray(r.T) @ np.asarray(demo.X_demo_start, np.float32)
+    T_start[1] = np.asarray(sim.ee_pose(scene, jax.tree_util.tree_map(lambda a: a[1], data)))   # refused: stays
+    final, traj = replay_trajectory(scene, data, T_start, demo.actions, LIVE)
+    S = LIVE.move_steps + demo.actions.shape[0]
+    assert traj.qpos.shape == (2, S + 1, scene.mj_model.nq) and traj.mocap_pos.shape[:2] == (2, S + 1)
+    np.testing.assert_array_equal(np.asarray(traj.qpos[:, 0]), np.asarray(data.qpos))
+    np.testing.assert_array_equal(np.asarray(traj.qpos[:, -1]), np.asarray(final.qpos))
+    err = jax.vmap(lambda d: sim.reach_error(scene, d))(final)
+    np.testing.assert_allclose(np.asarray(err.pos_err_mm)[0], r.pos_err_mm[0], atol=0.05)
+    with pytest.raises(ValueError, match="T_start"):
+        replay_trajectory(scene, data, T_start[:1], demo.actions, LIVE)
+
+
+def test_bad_video_settings_name_the_key(live):
+    from arj.experiments.reach import ReachConfig
+
+    with pytest.raises(ConfigError, match="video_scenes"):
+        load_config(ReachConfig, None, ["video=true", "scenes=2", "video_scenes=3"])
+    with pytest.raises(ConfigError, match="video_scenes"):
+        load_config(ReachConfig, None, ["video=true", "video_scenes=0"])
+    assert load_config(ReachConfig, None, ["scenes=2"]).video_scenes == 3     # video off: not checked
+    with pytest.raises(ValueError, match="video_scenes"):
+        _video.video_scene_indices(4, 3)
+    scene, demo, r, _, _ = live
+    with pytest.raises(ValueError, match="scenes"):
+        _video.live_video_frames(scene, demo, r, "reach", LIVE, (0, 2))
+    with pytest.raises(ValueError, match="tile"):
+        _video.live_video_frames(scene, demo, r, "reach", LIVE, (0,), tile=(63, 36))
+
+
+def _strip_times(x):
+    if isinstance(x, dict):
+        return {k: _strip_times(v) for k, v in x.items()
+                if not (k.endswith("_s") or k.endswith("_ms_per_scene") or k == "video")}
+    if isinstance(x, list):
+        return [_strip_times(v) for v in x]
+    return x
+
+
+def test_study_video_on_and_off(tmp_path):
+    from arj.experiments import reach
+
+    over = ["objects=['mug']", "scenes=2", "gripper.width=64", "gripper.height=36", "live.pixel_size=0.004",
+            "explorer=scan", "baselines=[]", "figures=false"]
+    off = reach.run(load_config(reach.ReachConfig, None, over), tmp_path / "off", progress=False)
+    cfg = load_config(reach.ReachConfig, None, over + ["video=true", "video_scenes=1"])
+    on = reach.run(cfg, tmp_path / "on", progress=False)
+    assert not list((tmp_path / "off").glob("*.mp4")) and "video" not in off["objects"]["mug"]
+    rec = on["objects"]["mug"]["video"]
+    path = tmp_path / "on" / rec["file"]
+    assert rec["file"] == "video_mug.mp4" and path.stat().st_size == rec["bytes"] and rec["scenes"] == [0]
+    cap = cv2.VideoCapture(str(path))
+    assert cap.isOpened() and int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == rec["frames"]
+    assert (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))) == \
+        (rec["width"], rec["height"]) == (_video.TILE[0], rec["height"])
+    cap.release()
+    assert json.loads((tmp_path / "on" / "results.json").read_text())["objects"]["mug"]["video"] == rec
+    # the results are those of the run without the video (timings aside; the config differs by the two keys)
+    a, b = _strip_times(off), _strip_times(on)
+    a.pop("config"), b.pop("config")
+    assert a == b
+    assert dataclasses.replace(cfg, video=False, video_scenes=3) == load_config(reach.ReachConfig, None, over)
