@@ -161,6 +161,18 @@ def test_oneshot_study_has_c2f_rows(tmp_path):
     oneshot.run(cfg, tmp_path, progress=False)
     saved = json.loads((tmp_path / "results.json").read_text())
     t = saved["tasks"]["button"]
+    # Ours: the button pressed in both live scenes, after the expert pressed it in its own demo scene
+    assert t["successes"] == 2 and t["refused"] == 0 and t["demo_check"]["success"], t
+    # ... and a replay from an unaligned start (the demo's own start pose) misses the shifted button
+    from arj.imitation.demo import load_demo
+    from arj.imitation.live import check_outcome
+
+    scene = sim.make_scene("button", gripper=cfg.gripper)
+    demo = load_demo(tmp_path / "demo_button.npz")
+    poses = np.array([[r["x"], r["y"], np.radians(r["yaw_deg"])] for r in t["per_scene"]], np.float32)
+    ok, _, _ = check_outcome(scene, "button", sim.live_data(scene, poses), np.repeat(demo.X_demo_start[None], 2, 0),
+                             demo.actions, cfg.live)
+    assert not ok.any()
     assert set(t["baselines"]) == {"c2f", "c2f_star"}
     for row, m in t["baselines"].items():
         assert m["successes"] + m["failures"] + m["refused"] == m["scenes"] == 2

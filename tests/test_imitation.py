@@ -55,7 +55,8 @@ def mug_reach():
 def test_reach_aligns_to_mm_and_deg(mug_reach):
     scene, demo, check = mug_reach
     assert check.success and check.pos_err_mm < 2.0
-    poses = sim.sample_live_poses(jax.random.PRNGKey(3), 2, "mug")
+    # the poses and K of the two-device test's one-device run: its subprocess finds these programs compiled
+    poses = sim.sample_live_poses(jax.random.PRNGKey(5), 3, "mug")
     r = align_and_repeat(scene, demo, poses, "reach", LIVE)
     assert not r.refused.any()
     # 4 mm cells and a 128 x 72 camera: still well under the thesis' errors
@@ -106,19 +107,8 @@ def test_guided_explorer_drives_align_and_repeat(mug_reach):
         align_and_repeat(scene, demo, poses, "reach", LIVE, explore_poses=np.eye(4)[None], explorer=explorer)
 
 
-def test_button_one_shot_succeeds():
-    scene = sim.make_scene("button", gripper=SMALL_CAM)
-    demo, check = record_demo(scene, "button", LIVE)
-    assert check.success
-    poses = sim.sample_live_poses(jax.random.PRNGKey(1), 2, "button")
-    r = align_and_repeat(scene, demo, poses, "button", LIVE)
-    assert r.success.all(), (r.success, r.align_pos_err_mm, r.align_yaw_err_deg)
-    # a replay from an unaligned start (the demo's own start pose) misses the shifted button
-    from arj.imitation.live import _check_outcome
-
-    data = sim.live_data(scene, poses)
-    ok, _, _ = _check_outcome(scene, "button", data, np.repeat(demo.X_demo_start[None], 2, 0), demo.actions, LIVE)
-    assert not ok.any()
+# The button one-shot (Table 5.2's first task, 2 live scenes) is checked with the oneshot study's run in
+# tests/test_baselines.py::test_oneshot_study_has_c2f_rows, together with a replay from the unaligned start.
 
 
 def test_scene_keys_depend_on_the_name_not_the_list():

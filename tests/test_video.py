@@ -2,8 +2,8 @@
 expected frames and size, the map fills up during the exploration, the gripper moves during the replay, a
 refused scene's column shows REFUSED and holds still, the replay's trajectory ends where the live phase's replay
 did, and a study run with the video off writes no file and the same results as with it on. Small on purpose:
-a 64 x 36 wrist camera, 4 mm cells, 2 scenes, 64 x 36 tiles."""
-import dataclasses
+a 64 x 36 wrist camera, 4 mm cells, 2 scenes, and one scene model for every run (so the programs compile
+once)."""
 import json
 
 import cv2
@@ -18,24 +18,43 @@ from arj.imitation.live import LiveConfig, align_and_repeat, record_demo, replay
 
 CAM = sim.GripperConfig(width=64, height=36)
 LIVE = LiveConfig(pixel_size=0.004)
-TILE = (64, 36)
 STRIDE = 6
 # scene 0 acts; scene 1 sticks out of the map and is refused (as in tests/test_imitation.py)
 POSES = np.array([[0.05, -0.04, 0.3], [0.27, 0.0, 0.2]], np.float32)
 
 
+OVER = ["objects=['mug']", "scenes=2", "gripper.width=64", "gripper.height=36", "live.pixel_size=0.004",
+        "explorer=scan", "baselines=[]", "figures=false"]
+
+
 @pytest.fixture(scope="module")
-def live():
+def live(tmp_path_factory):
+    """The reach study run twice on one scene model (video off, then on: the second run and everything after
+    reuse the first's compiled programs), then the live phase on POSES and its video frames (every STRIDE-th
+    control period)."""
+    from arj.experiments import reach
+
     scene = sim.make_scene("mug", gripper=CAM)
+
+    def same_scene(name, gripper, distractors=0, target_copy=False):
+        assert (name, gripper, distractors, target_copy) == ("mug", CAM, 0, False)
+        return scene
+
+    d = tmp_path_factory.mktemp("video")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(sim, "make_scene", same_scene)
+        off = reach.run(load_config(reach.ReachConfig, None, OVER), d / "off", progress=False)
+        on = reach.run(load_config(reach.ReachConfig, None, OVER + ["video=true", "video_scenes=2"]), d / "on",
+                       progress=False)
     demo, _ = record_demo(scene, "reach", LIVE)
     r = align_and_repeat(scene, demo, POSES, "reach", LIVE)
     assert not r.refused[0] and r.refused[1], r.refused
-    vf = _video.live_video_frames(scene, demo, r, "reach", LIVE, (0, 1), tile=TILE, stride=STRIDE)
+    vf = _video.live_video_frames(scene, demo, r, "reach", LIVE, (0, 1), stride=STRIDE)
     frames = list(vf.frames)
-    return scene, demo, r, vf, frames
+    return {"scene": scene, "demo": demo, "r": r, "vf": vf, "frames": frames, "off": off, "on": on, "dir": d}
 
 
-def _col(frame, v, tile=TILE):
+def _col(frame, v, tile=_video.TILE):
     """Column v of a composed frame: (header, external, wrist, map) as arrays."""
     x0 = v * (tile[0] + _video.GAP)
     c = frame[:, x0:x0 + tile[0]].astype(np.int32)
@@ -49,7 +68,7 @@ def _diff(a, b):
 
 
 def test_frames_count_size_and_content(live, tmp_path):
-    scene, demo, r, vf, frames = live
+    demo, r, vf, frames = live["demo"], live["r"], live["vf"], live["frames"]
     # the timeline: one frame per fused frame of the longer exploration, then every STRIDE-th control period of
     # the move and the replay, the last state included
     E = int(r.frames_used.max())
@@ -58,7 +77,7 @@ def test_frames_count_size_and_content(live, tmp_path):
     assert vf.explore_frames == E and vf.count == E + n_replay == len(frames)
     np.testing.assert_array_equal(vf.frames_used, r.frames_used)
     W, H = vf.size
-    assert W == 2 * TILE[0] + _video.GAP and H > 3 * TILE[1]
+    assert W == 2 * _video.TILE[0] + _video.GAP and H > 3 * _video.TILE[1]
     assert all(f.shape == (H, W, 3) and f.dtype == np.uint8 for f in frames)
 
     # the map of the acting scene fills up during the exploration: later maps differ from the first, and the
@@ -104,7 +123,7 @@ def test_frames_count_size_and_content(live, tmp_path):
 
 
 def test_replay_trajectory_ends_where_the_live_replay_did(live):
-    scene, demo, r, vf, _ = live
+    scene, demo, r = live["scene"], live["demo"], live["r"]
     data = sim.live_data(scene, POSES)
     T_start = np.asarray(r.T) @ np.asarray(demo.X_demo_start, np.float32)
     T_start[1] = np.asarray(sim.ee_pose(scene, jax.tree_util.tree_map(lambda a: a[1], data)))   # refused: stays
@@ -129,7 +148,7 @@ def test_bad_video_settings_name_the_key(live):
     assert load_config(ReachConfig, None, ["scenes=2"]).video_scenes == 3     # video off: not checked
     with pytest.raises(ValueError, match="video_scenes"):
         _video.video_scene_indices(4, 3)
-    scene, demo, r, _, _ = live
+    scene, demo, r = live["scene"], live["demo"], live["r"]
     with pytest.raises(ValueError, match="scenes"):
         _video.live_video_frames(scene, demo, r, "reach", LIVE, (0, 2))
     with pytest.raises(ValueError, match="tile"):
@@ -145,26 +164,29 @@ def _strip_times(x):
     return x
 
 
-def test_study_video_on_and_off(tmp_path):
+def test_study_video_on_and_off(live):
     from arj.experiments import reach
 
-    over = ["objects=['mug']", "scenes=2", "gripper.width=64", "gripper.height=36", "live.pixel_size=0.004",
-            "explorer=scan", "baselines=[]", "figures=false"]
-    off = reach.run(load_config(reach.ReachConfig, None, over), tmp_path / "off", progress=False)
-    cfg = load_config(reach.ReachConfig, None, over + ["video=true", "video_scenes=1"])
-    on = reach.run(cfg, tmp_path / "on", progress=False)
-    assert not list((tmp_path / "off").glob("*.mp4")) and "video" not in off["objects"]["mug"]
-    rec = on["objects"]["mug"]["video"]
-    path = tmp_path / "on" / rec["file"]
-    assert rec["file"] == "video_mug.mp4" and path.stat().st_size == rec["bytes"] and rec["scenes"] == [0]
+    off, on, d = live["off"], live["on"], live["dir"]
+    assert not list((d / "off").glob("*.mp4")) and "video" not in off["objects"]["mug"]
+    row = on["objects"]["mug"]
+    rec = row["video"]
+    path = d / "on" / rec["file"]
+    assert rec["file"] == "video_mug.mp4" and path.stat().st_size == rec["bytes"] and rec["scenes"] == [0, 1]
+    # its frames: the longer exploration of the two scenes, then every second control period of the move and
+    # the replay (default stride), the last one included
+    E = max(s["frames_used"] for s in row["per_scene"])
+    S = reach.ReachConfig().live.move_steps + row["actions"]
+    assert rec["explore_frames"] == E and rec["frames"] == E + len(range(0, S + 1, 2)) + (S % 2)
     cap = cv2.VideoCapture(str(path))
     assert cap.isOpened() and int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == rec["frames"]
     assert (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))) == \
-        (rec["width"], rec["height"]) == (_video.TILE[0], rec["height"])
+        (rec["width"], rec["height"]) == (2 * _video.TILE[0] + _video.GAP, live["vf"].size[1])
     cap.release()
-    assert json.loads((tmp_path / "on" / "results.json").read_text())["objects"]["mug"]["video"] == rec
-    # the results are those of the run without the video (timings aside; the config differs by the two keys)
-    a, b = _strip_times(off), _strip_times(on)
-    a.pop("config"), b.pop("config")
+    assert json.loads((d / "on" / "results.json").read_text())["objects"]["mug"]["video"] == rec
+    # the results are those of the run without the video (timings aside; the configs differ by the two keys)
+    a, b = dict(off), dict(on)
+    ca, cb = a.pop("config"), b.pop("config")
+    a, b = _strip_times(a), _strip_times(b)
     assert a == b
-    assert dataclasses.replace(cfg, video=False, video_scenes=3) == load_config(reach.ReachConfig, None, over)
+    assert {k: v for k, v in cb.items() if ca.get(k) != v} == {"video": True, "video_scenes": 2}

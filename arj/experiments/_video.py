@@ -27,14 +27,16 @@ walk). The video fuses the exact depth (no sensor model, no table levelling). Be
 the move the gripper jumps back to the start pose: the walk and the scan put it kinematically, the replay
 starts from the live scene's initial state, as ``align_and_repeat`` does.
 
-Size: three 320 x 180 tiles per column under a 36-pixel header, three columns 8 pixels apart: 976 x 576 pixels; a mug reach
-video (about 26 exploration and 70 replay frames) is about 1 MB.
+Size: three 320 x 180 tiles per column under a 36-pixel header, three columns 8 pixels apart: 976 x 576 pixels.
+``arj demo video=true`` wrote 80 frames (14 of the walk, 66 of the move and the replay; 6.7 s) in 0.77 MB; a
+scripted-scan reach video of 3 scenes (36 + 66 frames, 128 x 72 wrist camera) was 1.2 MB.
 """
 from __future__ import annotations
 
 import dataclasses
 import math
 import os
+import time
 from functools import partial
 from pathlib import Path
 from typing import Iterator, NamedTuple, Sequence
@@ -47,9 +49,9 @@ from mujoco import mjx
 from arj import sim
 from arj.geometry import (Intrinsics, cell_centers, empty_heightmap, empty_robust_heightmap, fuse_heightmap,
                           fuse_heightmap_robust, object_area)
-from arj.imitation.live import LiveConfig, LiveResult, replay_trajectory
+from arj.imitation.live import LiveConfig, LiveResult, ReplayTrajectory, replay_trajectory
 from arj.progress import Progress
-from arj.sim.scan import SCAN_MAX_DEPTH, default_scan_height, default_scan_poses, render_views
+from arj.sim.scan import SCAN_MAX_DEPTH, default_scan_height, default_scan_poses
 
 __all__ = ["TILE", "FPS", "STRIDE", "LIGHT", "AMBIENT", "VideoFrames", "external_camera", "look_at",
            "exploration_plan", "live_video_frames", "write_video", "write_live_video", "video_scene_indices"]
@@ -131,38 +133,50 @@ def _external(scene, intr: Intrinsics, datas, T_ext):
     return jnp.clip(jnp.round(rgb * 255.0), 0, 255).astype(jnp.uint8)
 
 
-@partial(jax.jit, static_argnums=(0, 1, 2, 3))
-def _explore_frame(scene, spec, intr_ext, fusion, datas, T_ext, T_ee, hm, active):
-    """One exploration frame of K scenes: the gripper put at ``T_ee`` float[K, 4, 4], its wrist depth fused into
-    ``hm`` where ``active`` bool[K]. Returns ``(hm, depth float32[K, H, W], external uint8[K, h, w, 3])``."""
+@partial(jax.jit, static_argnums=(0,))
+def _posed_states(scene, datas, T_ee):
+    """The states of V scenes (batched ``datas``) with the gripper put (kinematically, fingers open) at each of
+    ``T_ee`` float[V, E, 4, 4]: a ``ReplayTrajectory`` of E states per scene."""
+    def one(d, Ts):
+        def put(T):
+            p = sim.set_gripper_pose(scene, d, T)
+            return ReplayTrajectory(p.qpos, p.mocap_pos, p.mocap_quat, p.ctrl)
+
+        return jax.vmap(put)(Ts)
+
+    return jax.vmap(one)(datas, T_ee)
+
+
+@partial(jax.jit, static_argnums=(0, 1, 2))
+def _fuse_frame(scene, spec, fusion, hm, depth, T_cam, active):
+    """Fuse each of V wrist frames (``depth`` float32[V, H, W] m, ``T_cam`` float32[V, 4, 4]) into its map of
+    ``hm`` where ``active`` bool[V] (the live phase's rule: gripper box, ``SCAN_MAX_DEPTH``)."""
     intr = scene.info.intrinsics
     box = jnp.asarray(scene.info.gripper.gripper_box_array())
 
-    def one(d, T, h, a):
-        fr = render_views(scene, d, T[None])
+    def one(h, dp, T, a):
         if fusion is None:
-            new = fuse_heightmap(fr.depth, intr, fr.T_world_cam, spec, gripper_box=box, max_depth=SCAN_MAX_DEPTH,
-                                 prior=h)
+            new = fuse_heightmap(dp[None], intr, T[None], spec, gripper_box=box, max_depth=SCAN_MAX_DEPTH, prior=h)
         else:
-            new = fuse_heightmap_robust(fr.depth, intr, fr.T_world_cam, spec, gripper_box=box,
-                                        max_depth=SCAN_MAX_DEPTH, prior=h, config=fusion)
-        h = jax.tree_util.tree_map(lambda x, y: jnp.where(a, y, x), h, new)
-        return h, fr.depth[0], sim.set_gripper_pose(scene, d, T)
+            new = fuse_heightmap_robust(dp[None], intr, T[None], spec, gripper_box=box, max_depth=SCAN_MAX_DEPTH,
+                                        prior=h, config=fusion)
+        return jax.tree_util.tree_map(lambda x, y: jnp.where(a, y, x), h, new)
 
-    hm, depth, posed = jax.vmap(one)(datas, T_ee, hm, active)
-    return hm, depth, _external(scene, intr_ext, posed, T_ext)
+    return jax.vmap(one)(hm, depth, T_cam, active)
 
 
 @partial(jax.jit, static_argnums=(0, 1))
 def _state_frame(scene, intr_ext, datas, T_ext, qpos, mocap_pos, mocap_quat, ctrl):
-    """K scenes in the recorded state (``qpos`` float[K, nq], ``mocap_pos`` [K, nmocap, 3], ``mocap_quat``
-    [K, nmocap, 4], ``ctrl`` [K, nu]): ``(wrist depth float32[K, H, W], external uint8[K, h, w, 3])``."""
+    """V scenes in a recorded state (``qpos`` float[V, nq], ``mocap_pos`` [V, nmocap, 3], ``mocap_quat``
+    [V, nmocap, 4], ``ctrl`` [V, nu]): ``(wrist depth float32[V, H, W] m, T_world_cam float32[V, 4, 4] of the
+    wrist camera, external view uint8[V, h, w, 3] RGB)``. The wrist frame is ``arj.sim.render_views``' (the
+    gripper's geoms not drawn); the external view draws them."""
     d = datas.replace(qpos=qpos, mocap_pos=mocap_pos, mocap_quat=mocap_quat, ctrl=ctrl)
     d = jax.vmap(lambda x: mjx.kinematics(scene.mjx_model, x))(d)
     T_cam = jax.vmap(lambda x: sim.camera_pose(scene, x))(d)
     wrist = sim.render_depth_scenes(scene.mjx_model, d, T_cam, scene.info.intrinsics, max_depth=SCAN_MAX_DEPTH,
                                     geom_mask=sim.render_mask(scene))
-    return wrist.depth, _external(scene, intr_ext, d, T_ext)
+    return wrist.depth, T_cam, _external(scene, intr_ext, d, T_ext)
 
 
 def exploration_plan(scene, demo, result: LiveResult, cfg: LiveConfig, scenes: Sequence[int], data, walk=None):
@@ -189,6 +203,12 @@ def exploration_plan(scene, demo, result: LiveResult, cfg: LiveConfig, scenes: S
                     area_tolerance=float(cfg.area_tolerance), stop_at_target=True)
         xy, n_walk = np.asarray(w.xy_trace), np.asarray(w.frames_used).astype(int)
         looked = np.asarray(result.looked_again)[idx]
+        off = [int(k) for k, nw, u, lk in zip(idx, n_walk, used, looked) if not lk and nw != u]
+        if off:   # the walk is re-run on fewer scenes: float32 noise could change a step (not seen so far)
+            import sys
+
+            print(f"arj: video: the re-run walk of scenes {off} used other frame counts than the live phase's "
+                  f"({n_walk.tolist()} against {used.tolist()}); the video shows the re-run", file=sys.stderr)
         per = []
         for v in range(len(idx)):
             xyv = xy[v, :n_walk[v]]
@@ -257,9 +277,9 @@ def _text(img, s: str, org, scale: float, colour, thick: int = 1):
                 max(int(thick), 1), cv2.LINE_AA)
 
 
-def _label(img, s: str):
+def _label(img, s: str, colour=(255, 255, 255)):
     h = img.shape[0]
-    _text(img, s, (3, max(9, int(h * 0.08))), h / 450.0, (255, 255, 255))
+    _text(img, s, (3, max(9, int(h * 0.08))), h / 450.0, colour)
 
 
 def _refused(img):
@@ -276,7 +296,7 @@ def column(header: Sequence[str], external_rgb, wrist, hmap, header_px: int, ref
     """uint8[header_px + 3 h, w, 3] BGR: the header lines over the external view (``external_rgb``
     uint8[h, w, 3] RGB), the wrist depth tile and the map tile (BGR); REFUSED over the external view."""
     ext = np.ascontiguousarray(np.asarray(external_rgb)[..., ::-1])
-    _label(ext, "external")
+    _label(ext, "external", (60, 60, 60))
     wr, hm = wrist.copy(), hmap.copy()
     _label(wr, "wrist depth")
     _label(hm, "h_live")
@@ -396,10 +416,10 @@ def live_video_frames(scene, demo, result: LiveResult, task: str, cfg: LiveConfi
         hm = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (V,) + a.shape), empty)
         last = [None] * V
         maps = [None] * V
+        posed = _posed_states(scene, data, jnp.asarray(T_ee))
         for i in range(E):
-            active = jnp.asarray(i < n)
-            hm, depth, ext = _explore_frame(scene, spec, intr_ext, fusion, data, T_ext, jnp.asarray(T_ee[:, i]), hm,
-                                            active)
+            depth, T_cam, ext = _state_frame(scene, intr_ext, data, T_ext, *(a[:, i] for a in posed))
+            hm = _fuse_frame(scene, spec, fusion, hm, depth, T_cam, jnp.asarray(i < n))
             height, seen = np.asarray(hm.height), np.asarray(hm.seen)
             depth, ext = np.asarray(depth), np.asarray(ext)
             cols = []
@@ -420,8 +440,8 @@ def live_video_frames(scene, demo, result: LiveResult, task: str, cfg: LiveConfi
                 if refused[v] else None for v in range(V)]
         qpos, mp, mq, ctrl = (np.asarray(a) for a in traj)
         for s in steps:
-            wrist, ext = _state_frame(scene, intr_ext, data, T_ext, jnp.asarray(qpos[:, s]), jnp.asarray(mp[:, s]),
-                                      jnp.asarray(mq[:, s]), jnp.asarray(ctrl[:, s]))
+            wrist, _, ext = _state_frame(scene, intr_ext, data, T_ext, jnp.asarray(qpos[:, s]),
+                                         jnp.asarray(mp[:, s]), jnp.asarray(mq[:, s]), jnp.asarray(ctrl[:, s]))
             wrist, ext = np.asarray(wrist), np.asarray(ext)
             phase = (f"move to T @ X_demo_start {s}/{move}" if s <= move else
                      f"replay {s - move}/{S - move}")
@@ -476,12 +496,14 @@ def write_live_video(path, scene, demo, result: LiveResult, task: str, cfg: Live
                      distractor_poses=None, walk=None, tile=TILE, stride: int = STRIDE, fps: float = FPS,
                      progress: bool = True, desc: str = "video") -> dict:
     """``live_video_frames`` written to the MP4 ``path`` (``write_video``). Returns the JSON-ready record
-    ``{"file", "scenes", "frames", "explore_frames", "width", "height", "fps", "stride", "bytes"}`` (``file``
-    the file name, ``bytes`` its size)."""
+    ``{"file", "scenes", "frames", "explore_frames", "width", "height", "fps", "stride", "bytes", "render_s"}``
+    (``file`` the file name, ``bytes`` its size, ``render_s`` the wall time of it all: the walk's re-run, the
+    trajectory, rendering and writing, compilation included)."""
+    t0 = time.perf_counter()
     vf = live_video_frames(scene, demo, result, task, cfg, scenes, distractor_poses=distractor_poses, walk=walk,
                            tile=tile, stride=stride)
     n = write_video(path, vf.frames, vf.size, fps, vf.count, progress, desc)
     path = Path(path)
     return {"file": path.name, "scenes": list(vf.scenes), "frames": int(n), "explore_frames": int(vf.explore_frames),
             "width": int(vf.size[0]), "height": int(vf.size[1]), "fps": float(fps), "stride": int(stride),
-            "bytes": int(path.stat().st_size)}
+            "bytes": int(path.stat().st_size), "render_s": time.perf_counter() - t0}
