@@ -124,17 +124,12 @@ def prepare_object(object_name: str, task: str, cfg: LiveConfig, gripper: sim.Gr
         save_demo(Path(out_dir) / f"demo_{sim.object_label(object_name)}.npz", demo)
     explorer, renderer_info, walk = None, None, None
     if guided is not None:
-        # guided_explorer_for's two steps, keeping the renderer for the videos' re-run of the walk
-        from arj.experiments._guided import renderer_for_demo
-        from arj.explore import guided_explorer
+        from arj.experiments._guided import guided_explorer_for
 
         ckpt = None if out_dir is None else Path(out_dir) / f"renderer_{sim.object_label(object_name)}.npz"
         show = bar is not None and bar.enabled
-        t_r = time.perf_counter()
-        renderer, renderer_info, _ = renderer_for_demo(np.asarray(demo.h_demo), np.asarray(demo.seen), guided, ckpt,
-                                                       show)
-        renderer_info = dict(renderer_info, renderer_s=time.perf_counter() - t_r)
-        explorer = guided_explorer(renderer, guided.explore)
+        explorer, renderer_info, renderer = guided_explorer_for(demo, guided, ckpt, progress=show,
+                                                                with_renderer=True)
         walk = (renderer, guided.explore)
     return {"scene": scene, "demo": demo, "check": check, "explorer": explorer, "renderer_info": renderer_info,
             "demo_s": time.perf_counter() - t0, "walk": walk}

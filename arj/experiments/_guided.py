@@ -72,13 +72,16 @@ def renderer_for_demo(h_demo, seen_demo, guided: GuidedConfig, checkpoint_out: P
     return trained, _training_record(log, dataset_s), pairs
 
 
-def guided_explorer_for(demo, guided: GuidedConfig, checkpoint_out: Path | None = None, progress: bool = True):
+def guided_explorer_for(demo, guided: GuidedConfig, checkpoint_out: Path | None = None, progress: bool = True,
+                        with_renderer: bool = False):
     """Train (or load) the renderer on ``demo.h_demo`` and return ``(explorer, info)``: the ``explorer`` callable
     of ``align_and_repeat`` (the guided walk with ``guided.explore``; ``align_and_repeat`` calls it with its
     ``LiveConfig.area_tolerance``, where each scene stops) and the renderer's training record plus
-    ``renderer_s`` (wall time of training or loading)."""
+    ``renderer_s`` (wall time of training or loading). ``with_renderer``: ``(explorer, info, renderer)``, the
+    trained renderer too (the live-phase videos re-run the walk with it)."""
     t0 = time.perf_counter()
     renderer, info, _ = renderer_for_demo(np.asarray(demo.h_demo), np.asarray(demo.seen), guided, checkpoint_out,
                                           progress)
     info = dict(info, renderer_s=time.perf_counter() - t0)
-    return guided_explorer(renderer, guided.explore), info
+    explorer = guided_explorer(renderer, guided.explore)
+    return (explorer, info, renderer) if with_renderer else (explorer, info)
