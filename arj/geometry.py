@@ -418,12 +418,14 @@ def _check_depth_batch(depths, intrinsics, T_world_cam):
         raise ValueError(f"T_world_cam.shape={tuple(T_world_cam.shape)}: expected ({depths.shape[0]}, 4, 4)")
 
 
-@partial(jax.jit, static_argnames=("intrinsics", "spec", "max_depth"))
-def _fuse(depths, T_world_cam, gripper_box, prior_height, prior_seen, *, intrinsics, spec, max_depth):
-    pts, valid = jax.vmap(lambda d: depth_to_points(d, intrinsics, max_depth))(depths)  # [N,H,W,3]
-    lo, hi = gripper_box[0], gripper_box[1]
-    in_gripper = jnp.all((pts >= lo) & (pts <= hi), axis=-1)
-    world = einsum("nij,nhwj->nhwi", T_world_cam[:, :3, :3], pts) + T_world_cam[:, None, None, :3, 3]
+def _frame_cell_points(depth, T_world_cam, gripper_box, intrinsics, spec, max_depth):
+    """The point rules of every fusion, for one frame ``depth`` float[H, W] (m) at ``T_world_cam`` float[4, 4]:
+    ``(flat int32[H * W], z float32[H * W])`` -- each point's cell index ``row * cols + col`` (``rows * cols``,
+    the dropped sentinel, for a point with no reading, inside ``gripper_box``, outside the grid or the height
+    range, or non-finite) and its height above the table (m, clipped at 0)."""
+    pts, valid = depth_to_points(depth, intrinsics, max_depth)
+    in_gripper = jnp.all((pts >= gripper_box[0]) & (pts <= gripper_box[1]), axis=-1)
+    world = einsum("ij,hwj->hwi", T_world_cam[:3, :3], pts) + T_world_cam[:3, 3]
     x, y, z = world[..., 0], world[..., 1], world[..., 2]
     col = jnp.floor((x - spec.x_min) / spec.pixel_size).astype(jnp.int32)
     row = jnp.floor((y - spec.y_min) / spec.pixel_size).astype(jnp.int32)
@@ -431,9 +433,15 @@ def _fuse(depths, T_world_cam, gripper_box, prior_height, prior_seen, *, intrins
     keep = (valid & ~in_gripper & jnp.all(jnp.isfinite(world), axis=-1)
             & (col >= 0) & (col < spec.cols) & (row >= 0) & (row < spec.rows)
             & (z >= spec.z_min) & (z <= spec.z_max))
-    n_cells = spec.rows * spec.cols
-    flat = jnp.where(keep, row * spec.cols + col, n_cells).reshape(-1)  # n_cells = dropped sentinel
-    zc = jnp.clip(z, 0.0, None).reshape(-1)
+    flat = jnp.where(keep, row * spec.cols + col, spec.rows * spec.cols).reshape(-1)
+    return flat, jnp.clip(z, 0.0, None).reshape(-1)
+
+
+@partial(jax.jit, static_argnames=("intrinsics", "spec", "max_depth"))
+def _fuse(depths, T_world_cam, gripper_box, prior_height, prior_seen, *, intrinsics, spec, max_depth):
+    flat, zc = jax.vmap(lambda d, T: _frame_cell_points(d, T, gripper_box, intrinsics, spec, max_depth))(
+        depths, T_world_cam)
+    flat, zc = flat.reshape(-1), zc.reshape(-1)
     height = prior_height.reshape(-1).at[flat].max(zc, mode="drop").reshape(spec.shape)
     seen = prior_seen.reshape(-1).at[flat].set(True, mode="drop").reshape(spec.shape)
     return Heightmap(height, seen)
@@ -731,17 +739,7 @@ def _frame_cells(depths, T_world_cam, gripper_box, *, intrinsics, spec, max_dept
     n_cells = spec.rows * spec.cols
 
     def one(depth, T):
-        pts, valid = depth_to_points(depth, intrinsics, max_depth)
-        in_gripper = jnp.all((pts >= gripper_box[0]) & (pts <= gripper_box[1]), axis=-1)
-        world = einsum("ij,hwj->hwi", T[:3, :3], pts) + T[:3, 3]
-        x, y, z = world[..., 0], world[..., 1], world[..., 2]
-        col = jnp.floor((x - spec.x_min) / spec.pixel_size).astype(jnp.int32)
-        row = jnp.floor((y - spec.y_min) / spec.pixel_size).astype(jnp.int32)
-        keep = (valid & ~in_gripper & jnp.all(jnp.isfinite(world), axis=-1)
-                & (col >= 0) & (col < spec.cols) & (row >= 0) & (row < spec.rows)
-                & (z >= spec.z_min) & (z <= spec.z_max))
-        flat = jnp.where(keep, row * spec.cols + col, n_cells).reshape(-1)
-        zc = jnp.clip(z, 0.0, None).reshape(-1)
+        flat, zc = _frame_cell_points(depth, T, gripper_box, intrinsics, spec, max_depth)
         if stat == "mean":
             tot = jnp.zeros(n_cells, jnp.float32).at[flat].add(zc, mode="drop")
             cnt = jnp.zeros(n_cells, jnp.float32).at[flat].add(1.0, mode="drop")
