@@ -39,7 +39,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 __all__ = ["atomic_write_bytes", "atomic_write_text", "atomic_write_json", "save_arrays", "load_arrays",
-           "save_pytree", "load_pytree", "read_header", "FileFormatError", "append_jsonl", "read_jsonl",
+           "save_pytree", "load_pytree", "read_header", "read_version", "FileFormatError", "append_jsonl", "read_jsonl",
            "repair_jsonl", "Schema", "Array", "Value", "check_arrays", "check_value", "claim_out_dir",
            "OutDirError", "DEFAULT_MAX_BYTES", "MAX_HEADER_BYTES", "MAX_JSONL_LINE_BYTES"]
 
@@ -673,6 +673,25 @@ def read_header(path: str | os.PathLike, *, fmt: str, version: int | tuple[int, 
     """The metadata of an ``save_arrays`` file, checked against ``metadata`` (name -> ``Value``) along with
     the container, format and version, without inflating any array. ``FileFormatError`` as ``load_arrays``."""
     return _load(path, fmt, version, Schema(metadata=dict(metadata or {})), None, header_only=True)[1]
+
+
+def read_version(path: str | os.PathLike, *, fmt: str, version: int | tuple[int, ...]) -> int:
+    """The format version of a ``save_arrays`` file, one of ``version``, checked with the container and the
+    format without inflating any array (for a reader of several versions, which then loads with that version's
+    schema). ``FileFormatError`` as ``load_arrays``."""
+    path = Path(path)
+    versions = (version,) if isinstance(version, int) else tuple(version)
+    _check_path(path, DEFAULT_MAX_BYTES)
+    try:
+        with zipfile.ZipFile(path) as z:
+            header, _, _ = _open_header(z, path, fmt, versions, Schema())
+    except FileFormatError:
+        raise
+    except (MemoryError, KeyboardInterrupt):
+        raise
+    except Exception as e:  # noqa: BLE001 - as _load
+        raise FileFormatError(f"{path}: corrupted or truncated file ({type(e).__name__}: {_short(str(e), 200)})") from e
+    return int(header["version"])
 
 
 def _flatten_named(tree):

@@ -46,6 +46,7 @@ def main():
     ap.add_argument("--members-mode", choices=("map", "vmap", "both"), default=None, help="override train.members")
     ap.add_argument("--method", choices=("deep_ensemble", "mc_dropout", "mimo"), default="deep_ensemble",
                     help="DE: its members; mc_dropout / mimo: --members trainings (seeds) of the one net")
+    ap.add_argument("--unroll", type=int, default=None, help="override train.unroll (lax.scan unroll factor)")
     ap.add_argument("--baseline-members", type=int, default=None, help="members timed sequentially (default all)")
     args = ap.parse_args()
 
@@ -61,7 +62,8 @@ def main():
     cfg = cfglib.load_config(ringpeg.RingpegConfig, cfg_file,
                              [f"train.epochs={args.epochs}", f"deep_ensemble.members={args.members}"]
                              + ([f"train.members={args.members_mode}"] if args.members_mode in ("map", "vmap")
-                                else []))
+                                else [])
+                             + ([f"train.unroll={args.unroll}"] if args.unroll else []))
     d = cfg.data
     load_before = os.getloadavg()
 
@@ -151,6 +153,7 @@ def main():
                              f"to {args.members})", "seq_train_s": round(seq_s, 3),
                      "speedup_vs_separate": round(seq_s / train_s, 2)},
         "members_mode": modes[0],
+        "unroll": cfg.train.unroll,
         "modes": per_mode,
         "machine": {"cpus": os.cpu_count(), "loadavg_before": [round(x, 2) for x in load_before],
                     "loadavg_after": [round(x, 2) for x in os.getloadavg()], "jax": jax.__version__},

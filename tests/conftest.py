@@ -9,6 +9,26 @@ from arj.jaxcache import enable_compilation_cache  # noqa: E402
 enable_compilation_cache()
 
 
+def _log_compiles(path: str) -> None:
+    """With ``ARJ_COMPILE_LOG=<file>``: append ``test<TAB>function<TAB>seconds`` for every XLA compilation (or
+    persistent-cache load) to ``<file>.<worker>``: where the suite's time goes."""
+    from jax import monitoring
+
+    out = f"{path}.{os.environ.get('PYTEST_XDIST_WORKER', 'main')}"
+
+    def listen(event, duration, fun_name="?", **_):
+        if event == "/jax/core/compile/backend_compile_duration":
+            test = os.environ.get("PYTEST_CURRENT_TEST", "?").split(" ")[0]
+            with open(out, "a") as f:
+                f.write(f"{test}\t{fun_name}\t{duration:.3f}\n")
+
+    monitoring.register_event_duration_secs_listener(listen)
+
+
+if os.environ.get("ARJ_COMPILE_LOG"):
+    _log_compiles(os.environ["ARJ_COMPILE_LOG"])
+
+
 import gc  # noqa: E402
 
 import pytest  # noqa: E402

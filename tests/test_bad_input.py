@@ -226,8 +226,8 @@ def test_malformed_and_foreign_files(tmp_path, demo_file):
              "not valid JSON")
     save_arrays(tmp_path / "other.npz", arrays, fmt="arj.renderer", version=1, metadata=meta)
     _refused(tmp_path / "other.npz", "format 'arj.renderer'", "'arj.demo'")
-    save_arrays(tmp_path / "v2.npz", arrays, fmt=DEMO_FORMAT, version=2, metadata=meta)
-    _refused(tmp_path / "v2.npz", "version 2")
+    save_arrays(tmp_path / "v3.npz", arrays, fmt=DEMO_FORMAT, version=3, metadata=meta)   # v2 is multi-step
+    _refused(tmp_path / "v3.npz", "version 3")
     (tmp_path / "folder.npz").mkdir()
     _refused(tmp_path / "folder.npz", "folder")
     with pytest.raises(FileNotFoundError):

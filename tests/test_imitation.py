@@ -66,6 +66,39 @@ def test_reach_aligns_to_mm_and_deg(mug_reach):
     np.testing.assert_allclose(r.dyaw_deg, true_yaw, atol=1.5)
 
 
+def test_one_compiled_replay_serves_other_workspaces_cameras_batches_and_lengths(mug_reach):
+    """The replay's program takes the model's arrays as inputs and pads K / T (arj.sim.physics.replay_shapes):
+    a mug scene of another workspace side and camera, K = 1 or 3, 7 or 20 actions lowers to the same program
+    (the persistent compilation cache then serves it), and the padding changes no scene's result."""
+    import jax.numpy as jnp
+
+    from arj.imitation import live
+
+    scene, demo, _ = mug_reach
+    other = sim.make_scene("mug", 0.45, gripper=sim.GripperConfig(width=48, height=27))
+    assert other.mjx_model.geom_size.tolist() != scene.mjx_model.geom_size.tolist()   # a different table
+
+    def hlo(sc, k, t):
+        kp, tp = sim.replay_shapes(k, t)
+        d = sim.live_data(sc, jnp.zeros((kp, 3), jnp.float32))
+        T = jnp.broadcast_to(jnp.eye(4, dtype=jnp.float32), (kp, 4, 4))
+        return live._replay_batch.lower(sc, sc.mjx_model, d, T, jnp.zeros((tp, 7), jnp.float32), jnp.int32(t),
+                                        jnp.int32(20), jnp.float32(0.2), jnp.float32(1.0)).as_text()
+
+    assert sim.replay_shapes(1, 7) == sim.replay_shapes(3, 20) == (4, 32)
+    assert sim.replay_shapes(5, 33) == (5, 64)
+    assert hlo(scene, 3, 20) == hlo(other, 1, 7)
+    # padded and unpadded batches agree scene by scene
+    poses = np.array([[0.02, -0.03, 0.2], [-0.05, 0.04, -0.4], [0.0, 0.06, 1.0]], np.float32)
+    data = sim.live_data(scene, jnp.asarray(poses))
+    T0 = jax.vmap(lambda d: sim.ee_pose(scene, d))(data)
+    acts = jnp.asarray(demo.actions[:9])
+    three = live.replay(scene, data, T0, acts, LIVE)
+    one = live.replay(scene, jax.tree_util.tree_map(lambda a: a[1:2], data), T0[1:2], acts, LIVE)
+    assert three.qpos.shape[0] == 3 and one.qpos.shape[0] == 1
+    np.testing.assert_allclose(np.asarray(one.qpos[0]), np.asarray(three.qpos[1]), atol=1e-6)
+
+
 def test_refuses_object_outside_workspace(mug_reach):
     scene, demo, _ = mug_reach
     poses = np.array([[0.0, 0.0, 0.3], [0.27, 0.0, 0.2]], np.float32)  # second one sticks out of the map

@@ -148,6 +148,9 @@ def test_config_files_and_thesis_sizes():
     assert (d.image_size, d.n_train, d.train_z, d.train_half_range, d.yaw_range_deg) == (128, 8000, 0.15, 0.08, 8.0)
     assert (d.hr_traj, d.hr_steps, d.hr_z_start, d.hr_z_end) == (10, 50, 0.20, 0.11)
     assert thesis.deep_ensemble.members == 20 and thesis.mimo.heads == 3 and thesis.mc_dropout.passes == 20
+    # beta-NLL with beta = 1: the plain NLL leaves yaw unlearned (docs/results-ringpeg.md)
+    assert (thesis.deep_ensemble.loss, thesis.deep_ensemble.beta, thesis.train.unroll) == ("beta_nll", 1.0, 1)
+    assert ringpeg.settings_for(cfglib.load_config(ringpeg.RingpegConfig, None, ["train.unroll=3"])).unroll == 3
     de = ringpeg.params_per_network(thesis, "deep_ensemble")
     mc = ringpeg.params_per_network(thesis, "mc_dropout")
     mi = ringpeg.params_per_network(thesis, "mimo")

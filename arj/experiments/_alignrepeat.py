@@ -246,6 +246,22 @@ def scene_records(r: LiveResult, placed=None) -> list[dict]:
     return out
 
 
+def scatter_moved(ax, T, px, py, every: int, label: str):
+    """On the map axes ``ax``: every ``every``-th demo object cell centre (``px``, ``py`` float[N], m) moved by
+    the 4 x 4 world alignment ``T`` (red dots: where the alignment puts the demo object in the live map)."""
+    qx = T[0, 0] * px + T[0, 1] * py + T[0, 3]
+    qy = T[1, 0] * px + T[1, 1] * py + T[1, 3]
+    ax.scatter(qx[::every], qy[::every], s=1, c="r", alpha=0.5, label=label)
+    ax.legend(fontsize=8, loc="upper right")
+
+
+def label_map_axes(axes):
+    """x / y labels (m) on each map axes of ``axes``."""
+    for a in axes:
+        a.set_xlabel("x (m)")
+        a.set_ylabel("y (m)")
+
+
 def plot_alignment(path: Path, name: str, demo, r: LiveResult, k: int = 0) -> Path | None:
     """Figure 5.2 for scene ``k``: score against angle, the demo map, the live map, and the demo object's
     outline carried by the estimated ``T`` drawn on the live map."""
@@ -269,16 +285,9 @@ def plot_alignment(path: Path, name: str, demo, r: LiveResult, k: int = 0) -> Pa
     mask = demo.h_demo > demo.object_threshold
     rows, cols = np.nonzero(mask)
     xc, yc = cell_centers(spec, numpy=True)
-    px, py = xc[cols], yc[rows]
-    T = r.T[k]
-    qx = T[0, 0] * px + T[0, 1] * py + T[0, 3]
-    qy = T[1, 0] * px + T[1, 1] * py + T[1, 3]
-    ax[2].scatter(qx[::7], qy[::7], s=1, c="r", alpha=0.5, label="demo object moved by T")
+    scatter_moved(ax[2], r.T[k], xc[cols], yc[rows], 7, "demo object moved by T")
     ax[2].set_title(f"h_live (scene {k}), dyaw {float(r.dyaw_deg[k]):.1f} deg")
-    ax[2].legend(fontsize=8, loc="upper right")
-    for a in ax[1:]:
-        a.set_xlabel("x (m)")
-        a.set_ylabel("y (m)")
+    label_map_axes(ax[1:])
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -54,7 +54,8 @@ ROW_LABELS = {"c2f": "C2F", "c2f_star": "C2F*"}
 class OneshotConfig:
     """Table 5.2 study."""
 
-    tasks: tuple[str, ...] = field(("button", "mug", "drawer"), choices=sim.TASK_OBJECTS)
+    tasks: tuple[str, ...] = field(("button", "mug", "drawer"), help="task objects: button, mug, drawer, or the "
+                                   "bundled mesh mug arj:mug (docs/objects.md)")
     scenes: int = field(20, ge=1)
     seed: int = field(0, ge=0)
     yaw_range_deg: tuple[float, float] = (-45.0, 45.0)
@@ -72,6 +73,15 @@ class OneshotConfig:
     guided: GuidedConfig = GuidedConfig()
 
     def __post_init__(self):
+        from arj.config import ConfigError
+        from arj.sim.catalog import task_of
+
+        for t in self.tasks:
+            if task_of(t) is None:
+                raise ConfigError(f"tasks: {t!r}: expected one of {list(sim.TASK_OBJECTS)} or 'arj:mug' (the "
+                                  "mesh mug, docs/objects.md)")
+        if len(set(self.tasks)) != len(self.tasks):
+            raise ConfigError(f"tasks: {list(self.tasks)}: a task is named twice")
         check_distractors(self.distractors)
         check_video_scenes(self.video, self.video_scenes, self.scenes)
 

@@ -22,6 +22,7 @@ STUDIES: dict[str, tuple[str, str]] = {
     "ringpeg": ("arj.experiments.ringpeg", "RingpegConfig"),
     "demo": ("arj.experiments.reach", "DemoConfig"),   # the reach study, smaller: arj demo
     "robustness": ("arj.experiments.robustness", "RobustnessConfig"),
+    "multistep": ("arj.experiments.multistep", "MultistepConfig"),
 }
 
 # What ``arj demo`` runs (on its defaults, config file configs/<study>.toml if present). The align-and-repeat

@@ -126,6 +126,7 @@ class TrainConfig:
     warmup_steps: int = field(0, ge=0)
     members: str = field("map", choices=("map", "vmap"),
                          help="deep-ensemble members one after the other (map) or batched (vmap); see uq.TrainSettings")
+    unroll: int = field(1, ge=1, help="lax.scan unroll factor of the training loop (uq.TrainSettings.unroll)")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -282,7 +283,7 @@ def net_for(config: RingpegConfig, name: str) -> nn.Layer:
 def settings_for(config: RingpegConfig) -> uq.TrainSettings:
     t = config.train
     return uq.TrainSettings(epochs=t.epochs, batch_size=t.batch_size, optimizer=t.optimizer, schedule=t.schedule,
-                            warmup_steps=t.warmup_steps, members=t.members)
+                            warmup_steps=t.warmup_steps, members=t.members, unroll=t.unroll)
 
 
 def hyper_for(config: RingpegConfig, name: str) -> uq.Hyper:

@@ -493,6 +493,24 @@ def _scan_batch(scene, data, params, path, v_demo, carry, cfg, *, spec, cspec, r
     return jax.vmap(one)(data, carry)
 
 
+_GUIDED_ONLY = dict(pred_threshold=0.0, fallback_weight=0.0, distance_power=0.0, goal="centroid",
+                    coverage_slack=0.0, coverage_fov=1.0)
+
+
+def _program_cfg(cfg: ExploreConfig) -> ExploreConfig:
+    """``cfg`` as the compiled step reads it (it is a static argument): the fields the policy's step does not
+    read set to fixed values -- the step budget unless ``use_scan`` (the Python loop counts the steps), the
+    guided walk's own knobs for the random and scripted walks, the step size for the scripted walk (its path
+    is computed outside) -- so runs whose steps are the same code (the scripted walk and the line oracle, two
+    budgets) share one compiled program."""
+    c = cfg if cfg.use_scan else dataclasses.replace(cfg, steps=0)
+    if cfg.policy != "guided":
+        c = dataclasses.replace(c, **_GUIDED_ONLY)
+    if cfg.policy == "scripted":
+        c = dataclasses.replace(c, step_size=ExploreConfig.step_size)
+    return c
+
+
 def _run(scene, data, params, path, keys, cfg, v_demo, **static):
     """Frame 0 then ``cfg.steps`` moves: one ``lax.scan`` (``cfg.use_scan``) or a Python loop over one jitted,
     vmapped step (the default: XLA:CPU runs the renderer's convolutions inside a while loop ~8x slower).
@@ -509,12 +527,12 @@ def _run(scene, data, params, path, keys, cfg, v_demo, **static):
         xys = jnp.zeros((v0.shape[0], 0, 2), jnp.float32)
         ss = jnp.zeros((v0.shape[0], 0), jnp.float32)
     elif cfg.use_scan:
-        carry, frames = _scan_batch(scene, data, params, path, v_demo, carry, cfg, **static)
+        carry, frames = _scan_batch(scene, data, params, path, v_demo, carry, _program_cfg(cfg), **static)
         vs, xys, ss = frames.v, frames.xy, frames.seen
     else:
-        outs = []
+        outs, pcfg = [], _program_cfg(cfg)
         for t in range(1, cfg.steps + 1):
-            carry, o = _step_batch(scene, data, params, path, v_demo, carry, cfg, jnp.int32(t), **static)
+            carry, o = _step_batch(scene, data, params, path, v_demo, carry, pcfg, jnp.int32(t), **static)
             outs.append(o)
         vs, xys, ss = (jnp.stack([getattr(o, n) for o in outs], 1) for n in WalkFrame._fields)
     v_trace = jnp.concatenate([v0[:, None], vs], 1)

@@ -41,6 +41,14 @@ rows; the live phase refuses to replay a demo whose period differs from the scen
 ``object_threshold`` (m, in (0, 1]), ``v_demo`` (int >= 1, must equal V(h_demo) at the threshold). Sizes:
 N <= 10000 frames, H, W, rows, cols <= 16384, T <= 10**7, all arrays together <= 4 GiB. Anything else raises
 ``FileFormatError`` (a ValueError) naming the file, the array or field, the value and what was expected.
+
+Format version 2 (``DEMO_SCHEMA_V2``): a multi-step demonstration (``Demo.segments``, docs/multistep.md): every
+v1 array and field -- step 0's scan and map, and the WHOLE action stream -- plus ``seg_begin`` / ``seg_steps``
+int64[S] (step k's rows of ``actions``), ``seg_X_start`` float32[S, 4, 4], ``seg_mask`` bool[S, rows, cols] (each
+step's object in its map), ``later_depths`` float32[M, H, W] / ``later_T_world_cam`` float32[M, 4, 4] /
+``later_frames`` int64[S - 1] (the scans before steps 1.., concatenated), ``later_h_demo`` float32[S - 1, rows,
+cols] / ``later_seen`` (their maps); metadata ``segment_objects`` (S names) and ``later_v_demo``. ``save_demo``
+writes a demo without segments as v1 (as before) and one with segments as v2; ``load_demo`` reads both.
 """
 from __future__ import annotations
 
@@ -52,13 +60,18 @@ import numpy as np
 
 from arj.geometry import (DEFAULT_OBJECT_THRESHOLD, HeightmapSpec, Intrinsics, RobustFusionConfig, fuse_heightmap,
                           fuse_heightmap_robust, object_area)
-from arj.io import Array, FileFormatError, Schema, Value, check_arrays, load_arrays, save_arrays
+from arj.io import Array, FileFormatError, Schema, Value, check_arrays, load_arrays, read_version, save_arrays
 
-__all__ = ["Demo", "make_demo", "save_demo", "load_demo", "DEMO_FORMAT", "DEMO_VERSION", "DEMO_SCHEMA",
+__all__ = ["Demo", "DemoSegment", "make_demo", "make_segment_demo", "segment_demo", "save_demo", "load_demo",
+           "DEMO_FORMAT", "DEMO_VERSION", "DEMO_VERSION_SEGMENTS", "DEMO_VERSIONS", "DEMO_SCHEMA", "DEMO_SCHEMA_V2",
+           "MAX_SEGMENTS",
            "MAX_LINEAR_SPEED", "MAX_ANGULAR_SPEED"]
 
 DEMO_FORMAT = "arj.demo"
-DEMO_VERSION = 1
+DEMO_VERSION = 1          # the single-step layout, written for a demo without segments (as before)
+DEMO_VERSION_SEGMENTS = 2  # the multi-step layout: v1's arrays plus the segments (module docstring)
+DEMO_VERSIONS = (DEMO_VERSION, DEMO_VERSION_SEGMENTS)   # load_demo reads both
+MAX_SEGMENTS = 64
 MAX_LINEAR_SPEED = 2.0            # m/s: faster end-effector speeds in a demo log are a unit or logging error
 MAX_ANGULAR_SPEED = 2.0 * math.pi  # rad/s
 _MAX_PIXELS = 16384
@@ -80,6 +93,29 @@ class Demo(NamedTuple):
     control_dt: float
     gripper_box: np.ndarray
     object_threshold: float = DEFAULT_OBJECT_THRESHOLD
+    segments: tuple = ()   # () one step (v1); else a DemoSegment per step, segments[0] = the fields above
+
+
+class DemoSegment(NamedTuple):
+    """One step of a multi-step demonstration (format v2, see the module docstring).
+
+    object: name of the step's object of interaction; depths float32[N, H, W] (m) / T_world_cam float32[N, 4, 4]:
+    the scan taken before the step (after the previous one: the scene changed); h_demo float32[rows, cols] (m),
+    seen bool[rows, cols], v_demo (cells): its fused map; X_start float32[4, 4]: the end-effector pose where the
+    step's velocities start; begin, steps: the step's rows of the demo's whole action stream
+    ``actions[begin:begin + steps]`` (rows between two steps are the demonstrator's transit, replayed only by a
+    single-step pipeline); mask bool[rows, cols]: the step's object in ``h_demo`` (the map search's template)."""
+
+    object: str
+    depths: np.ndarray
+    T_world_cam: np.ndarray
+    h_demo: np.ndarray
+    seen: np.ndarray
+    v_demo: int
+    X_start: np.ndarray
+    begin: int
+    steps: int
+    mask: np.ndarray
 
 
 def _spec_array(spec: HeightmapSpec) -> np.ndarray:
@@ -226,22 +262,188 @@ def make_demo(task: str, depths, T_world_cam, intrinsics: Intrinsics, spec: Heig
                           control_dt=float(control_dt), gripper_box=gripper_box, object_threshold=float(object_threshold)))
 
 
+def _segments_problem(arrays: dict, meta: dict) -> str | None:
+    """v2's checks across arrays, after v1's (``_demo_problem``): the segments against each other and the rest."""
+    msg = _demo_problem(arrays, meta)
+    if msg:
+        return msg
+    S = arrays["seg_begin"].shape[0]
+    objs = meta["segment_objects"]
+    if len(objs) != S:
+        return f"segment_objects has {len(objs)} names: expected one per segment ({S})"
+    if arrays["later_frames"].shape[0] != S - 1:
+        return f"later_frames.shape={arrays['later_frames'].shape}: expected ({S - 1},), one per segment after the first"
+    if arrays["later_h_demo"].shape[0] != S - 1 or arrays["later_seen"].shape[0] != S - 1:
+        return (f"later_h_demo / later_seen hold {arrays['later_h_demo'].shape[0]} / {arrays['later_seen'].shape[0]} "
+                f"maps: expected {S - 1}, one per segment after the first")
+    intr = _intrinsics_of(arrays["intrinsics"])
+    if arrays["later_depths"].shape[1:] != (intr.height, intr.width):
+        return (f"later_depths.shape={arrays['later_depths'].shape}: expected (M, {intr.height}, {intr.width}) "
+                "from the intrinsics")
+    spec = _spec_of(arrays["spec"])
+    for name in ("seg_mask", "later_h_demo", "later_seen"):
+        if arrays[name].shape[1:] != spec.shape:
+            return f"{name}.shape={arrays[name].shape}: expected (n, {spec.rows}, {spec.cols}) from spec"
+    frames = arrays["later_frames"]
+    if frames.size and (frames.min() < 1 or int(frames.sum()) != arrays["later_depths"].shape[0]):
+        return (f"later_frames={frames.tolist()} must be >= 1 and sum to the {arrays['later_depths'].shape[0]} "
+                "frames of later_depths")
+    begin, steps, T = arrays["seg_begin"], arrays["seg_steps"], arrays["actions"].shape[0]
+    end = 0
+    for k in range(S):
+        if begin[k] < end or steps[k] < 1 or begin[k] + steps[k] > T:
+            return (f"segment {k} spans action rows [{begin[k]}, {begin[k] + steps[k]}): expected >= 1 row, after "
+                    f"the previous segment (row {end}) and within the {T} rows of actions")
+        end = int(begin[k] + steps[k])
+    if not np.array_equal(arrays["seg_X_start"][0], arrays["X_demo_start"]):
+        return "seg_X_start[0] differs from X_demo_start: expected the first segment to start at the demo's start"
+    for k in range(S):
+        if not arrays["seg_mask"][k].any():
+            return f"seg_mask[{k}] is empty: expected the cells of segment {k}'s object ({objs[k]!r})"
+    later_v = meta["later_v_demo"]
+    if len(later_v) != S - 1:
+        return f"later_v_demo has {len(later_v)} values: expected {S - 1}"
+    for k in range(S - 1):
+        v = int(object_area(arrays["later_h_demo"][k], meta["object_threshold"]))
+        if v != later_v[k]:
+            return f"later_v_demo[{k}]={later_v[k]} disagrees with later_h_demo[{k}] (V = {v} cells)"
+    return None
+
+
+_SEG = (1, MAX_SEGMENTS)
+DEMO_SCHEMA_V2 = Schema(
+    arrays={**DEMO_SCHEMA.arrays,
+            "seg_begin": Array("int64", ("S",), ge=0, doc="first action row of each segment"),
+            "seg_steps": Array("int64", ("S",), ge=1, doc="action rows of each segment"),
+            "seg_X_start": Array("float32", ("S", 4, 4), finite=True, check=_rigid,
+                                 doc="end-effector pose where each segment starts"),
+            "seg_mask": Array("bool", ("S", "rows", "cols"), doc="each segment's object in its map"),
+            "later_depths": Array("float32", ("M", "H", "W"), finite=False, ge=0.0,
+                                  doc="z-depth (m) of the scans before segments 1.., concatenated"),
+            "later_T_world_cam": Array("float32", ("M", 4, 4), finite=True, check=_rigid,
+                                       doc="camera-to-world poses of those frames"),
+            "later_frames": Array("int64", (None,), ge=1, doc="frames of each later segment's scan"),
+            "later_h_demo": Array("float32", (None, "rows", "cols"), finite=True, ge=0.0,
+                                  doc="fused map before each later segment, m"),
+            "later_seen": Array("bool", (None, "rows", "cols"), doc="observed cells of those maps")},
+    metadata={**DEMO_SCHEMA.metadata,
+              "segment_objects": Value(list, min_len=1, max_len=MAX_SEGMENTS, items=Value(str, min_len=1, max_len=200)),
+              "later_v_demo": Value(list, max_len=MAX_SEGMENTS, items=Value(int, ge=1))},
+    dims={**DEMO_SCHEMA.dims, "S": _SEG, "M": (0, 10_000 * MAX_SEGMENTS)},
+    check=_segments_problem)
+
+
+def make_segment_demo(task: str, segments, intrinsics: Intrinsics, spec: HeightmapSpec, actions, control_dt: float,
+                      gripper_box=None, object_threshold: float = DEFAULT_OBJECT_THRESHOLD) -> Demo:
+    """A multi-step ``Demo`` from ``segments`` (a list of dicts with ``object`` (str), ``depths`` float[N, H, W]
+    (m), ``T_world_cam`` float[N, 4, 4], ``X_start`` float[4, 4], ``begin``, ``steps`` (rows of ``actions``) and
+    ``mask`` bool[rows, cols]; each scan is fused into its map with ``fuse_heightmap``) and the whole action
+    stream ``actions`` float[T, 7]. The top-level fields are segment 0's scan and map with the whole stream, so a
+    single-step pipeline sees the demo as one step. Checked against ``DEMO_SCHEMA_V2`` (ValueError naming the
+    field)."""
+    if not 1 <= len(segments) <= MAX_SEGMENTS:
+        raise ValueError(f"segments: {len(segments)} given, expected 1..{MAX_SEGMENTS}")
+    gripper_box = (np.array([[1, 1, 1], [-1, -1, -1]], np.float32) if gripper_box is None
+                   else np.asarray(gripper_box, np.float32))
+    out = []
+    for k, sg in enumerate(segments):
+        depths = np.asarray(sg["depths"], np.float32)
+        T_cam = np.asarray(sg["T_world_cam"], np.float32)
+        hm = fuse_heightmap(depths, intrinsics, T_cam, spec, gripper_box=gripper_box)
+        h = np.asarray(hm.height)
+        mask = np.asarray(sg["mask"])
+        if mask.dtype != bool or mask.shape != spec.shape:
+            raise ValueError(f"segments[{k}]['mask']: dtype {mask.dtype}, shape {mask.shape}: expected "
+                             f"bool{list(spec.shape)}")
+        out.append(DemoSegment(object=str(sg["object"]), depths=depths, T_world_cam=T_cam, h_demo=h,
+                               seen=np.asarray(hm.seen), v_demo=int(object_area(h, object_threshold)),
+                               X_start=np.asarray(sg["X_start"], np.float32), begin=int(sg["begin"]),
+                               steps=int(sg["steps"]), mask=mask))
+    s0 = out[0]
+    demo = Demo(task=task, depths=s0.depths, T_world_cam=s0.T_world_cam, intrinsics=intrinsics, spec=spec,
+                h_demo=s0.h_demo, seen=s0.seen, v_demo=s0.v_demo, X_demo_start=s0.X_start,
+                actions=np.asarray(actions, np.float32), control_dt=float(control_dt), gripper_box=gripper_box,
+                object_threshold=float(object_threshold), segments=tuple(out))
+    arrays, meta = _arrays_meta_v2(demo)
+    check_arrays(DEMO_SCHEMA_V2, arrays, meta)
+    return demo
+
+
+def segment_demo(demo: Demo, k: int) -> Demo:
+    """Step ``k`` of a multi-step ``demo`` as a single-step ``Demo`` (its own scan, map, start pose and action
+    rows; ``task`` = ``"<task>/<k>:<object>"``) -- what ``arj.imitation.live.align_and_repeat`` replays for one
+    step. ValueError for a demo without segments or a ``k`` out of range."""
+    if not demo.segments:
+        raise ValueError(f"demo {demo.task!r} has no segments: expected a multi-step demo (format v2)")
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 0 <= k < len(demo.segments):
+        raise ValueError(f"k={k!r}: expected a segment index in 0..{len(demo.segments) - 1}")
+    sg = demo.segments[k]
+    return demo._replace(task=f"{demo.task}/{k}:{sg.object}", depths=sg.depths, T_world_cam=sg.T_world_cam,
+                         h_demo=sg.h_demo, seen=sg.seen, v_demo=sg.v_demo, X_demo_start=sg.X_start,
+                         actions=demo.actions[sg.begin:sg.begin + sg.steps], segments=())
+
+
+def _arrays_meta_v2(d: Demo) -> tuple[dict, dict]:
+    arrays, meta = _arrays_meta(d)
+    sg = d.segments
+    later = sg[1:]
+    H, W = d.intrinsics.height, d.intrinsics.width
+    rows, cols = d.spec.shape
+    arrays.update({
+        "seg_begin": np.array([s.begin for s in sg], np.int64), "seg_steps": np.array([s.steps for s in sg], np.int64),
+        "seg_X_start": np.stack([np.asarray(s.X_start, np.float32) for s in sg]),
+        "seg_mask": np.stack([np.asarray(s.mask) for s in sg]),
+        "later_depths": (np.concatenate([s.depths for s in later]) if later else np.zeros((0, H, W), np.float32)),
+        "later_T_world_cam": (np.concatenate([s.T_world_cam for s in later]) if later
+                              else np.zeros((0, 4, 4), np.float32)),
+        "later_frames": np.array([s.depths.shape[0] for s in later], np.int64),
+        "later_h_demo": (np.stack([s.h_demo for s in later]) if later else np.zeros((0, rows, cols), np.float32)),
+        "later_seen": (np.stack([s.seen for s in later]) if later else np.zeros((0, rows, cols), bool))})
+    meta.update({"segment_objects": [s.object for s in sg], "later_v_demo": [int(s.v_demo) for s in later]})
+    return arrays, meta
+
+
 def save_demo(path: str | Path, demo: Demo) -> Path:
-    """Write ``demo`` atomically as an ``arj.demo`` v1 ``.npz`` (refused, ValueError, unless it satisfies
-    ``DEMO_SCHEMA``: what is saved always loads)."""
+    """Write ``demo`` atomically as an ``arj.demo`` ``.npz``: a demo without segments in the v1 layout (as
+    always), a multi-step demo as v2 (``DEMO_SCHEMA_V2``). Refused (ValueError) unless it satisfies its
+    schema: what is saved always loads."""
+    if demo.segments:
+        arrays, meta = _arrays_meta_v2(demo)
+        return save_arrays(path, arrays, fmt=DEMO_FORMAT, version=DEMO_VERSION_SEGMENTS, metadata=meta,
+                           schema=DEMO_SCHEMA_V2)
     arrays, meta = _arrays_meta(demo)
     return save_arrays(path, arrays, fmt=DEMO_FORMAT, version=DEMO_VERSION, metadata=meta, schema=DEMO_SCHEMA)
 
 
 def load_demo(path: str | Path) -> Demo:
-    """Load an ``arj.demo`` file, checked against ``DEMO_SCHEMA`` (see the module docstring) before and while
-    reading. A missing file raises ``FileNotFoundError``; anything else wrong -- corrupted, truncated, crafted,
-    another format or version, a wrong dtype, shape, value or metadata type -- ``FileFormatError`` (a
+    """Load an ``arj.demo`` file of version 1 (one step) or 2 (several steps: ``Demo.segments``), checked against
+    ``DEMO_SCHEMA`` / ``DEMO_SCHEMA_V2`` (see the module docstring) before and while reading. A missing file
+    raises ``FileNotFoundError``; anything else wrong -- corrupted, truncated, crafted, another format or
+    version, a wrong dtype, shape, value or metadata type, segments that disagree -- ``FileFormatError`` (a
     ValueError) naming the file and the problem."""
-    arrays, meta = load_arrays(path, fmt=DEMO_FORMAT, version=DEMO_VERSION, schema=DEMO_SCHEMA)
+    version = read_version(path, fmt=DEMO_FORMAT, version=DEMO_VERSIONS)
+    schema = DEMO_SCHEMA_V2 if version == DEMO_VERSION_SEGMENTS else DEMO_SCHEMA
+    arrays, meta = load_arrays(path, fmt=DEMO_FORMAT, version=version, schema=schema)
+    intr, spec = _intrinsics_of(arrays["intrinsics"]), _spec_of(arrays["spec"])
+    segments = ()
+    if version == DEMO_VERSION_SEGMENTS:
+        offs = np.concatenate([[0], np.cumsum(arrays["later_frames"])]).astype(int)
+        segs = [DemoSegment(object=meta["segment_objects"][0], depths=arrays["depths"],
+                            T_world_cam=arrays["T_world_cam"], h_demo=arrays["h_demo"], seen=arrays["seen"],
+                            v_demo=int(meta["v_demo"]), X_start=arrays["seg_X_start"][0],
+                            begin=int(arrays["seg_begin"][0]), steps=int(arrays["seg_steps"][0]),
+                            mask=arrays["seg_mask"][0])]
+        for k in range(1, arrays["seg_begin"].shape[0]):
+            a, b = offs[k - 1], offs[k]
+            segs.append(DemoSegment(object=meta["segment_objects"][k], depths=arrays["later_depths"][a:b],
+                                    T_world_cam=arrays["later_T_world_cam"][a:b], h_demo=arrays["later_h_demo"][k - 1],
+                                    seen=arrays["later_seen"][k - 1], v_demo=int(meta["later_v_demo"][k - 1]),
+                                    X_start=arrays["seg_X_start"][k], begin=int(arrays["seg_begin"][k]),
+                                    steps=int(arrays["seg_steps"][k]), mask=arrays["seg_mask"][k]))
+        segments = tuple(segs)
     return Demo(task=meta["task"], depths=arrays["depths"], T_world_cam=arrays["T_world_cam"],
-                intrinsics=_intrinsics_of(arrays["intrinsics"]), spec=_spec_of(arrays["spec"]),
+                intrinsics=intr, spec=spec,
                 h_demo=arrays["h_demo"], seen=arrays["seen"], v_demo=int(meta["v_demo"]),
                 X_demo_start=arrays["X_demo_start"], actions=arrays["actions"],
                 control_dt=float(meta["control_dt"]), gripper_box=arrays["gripper_box"],
-                object_threshold=float(meta["object_threshold"]))
+                object_threshold=float(meta["object_threshold"]), segments=segments)

@@ -28,7 +28,8 @@ import numpy as np
 
 from arj.geometry import se3_exp, se3_log
 
-__all__ = ["Segment", "segments_to_actions", "expert_segments", "expert_actions", "EXPERT_TASKS", "ExpertConfig"]
+__all__ = ["Segment", "segments_to_actions", "expert_segments", "expert_actions", "EXPERT_TASKS", "ExpertConfig",
+           "MULTI_EXPERT_TASKS", "multi_expert_plan", "multi_expert_actions"]
 
 EXPERT_TASKS = ("reach", "button", "mug", "drawer")
 
@@ -118,6 +119,9 @@ def expert_segments(task: str, object_info, tip_offset: float, T_world_obj, T_st
     """The scripted interaction of ``task`` for an object (``arj.sim.objects.ObjectInfo``) at the TRUE pose
     ``T_world_obj`` float[4, 4], starting at TCP pose ``T_start``. ``tip_offset``: finger tips below the TCP
     along the approach axis (m)."""
+    from arj.sim.catalog import task_of  # the bundled mesh mug "arj:mug" runs the mug task
+
+    task = task if task in EXPERT_TASKS else (task_of(task) or task)
     if task not in EXPERT_TASKS:
         raise ValueError(f"task={task!r}: expected one of {EXPERT_TASKS}")
     obj = object_info
@@ -134,7 +138,7 @@ def expert_segments(task: str, object_info, tip_offset: float, T_world_obj, T_st
         return [Segment(T_start, 1.0, cfg.squeeze_s), Segment(_above(touch, travel_z), 1.0), Segment(touch, 1.0),
                 Segment(pushed, 1.0), hold(pushed, 1.0)]
     if task == "mug":
-        if obj.name != "mug":
+        if task_of(obj.name) != "mug":
             raise ValueError(f"task 'mug' needs the mug object, got {obj.name!r}")
         grasp = _at(T_world_obj, obj, "grasp")
         lifted = grasp.copy()
@@ -157,3 +161,77 @@ def expert_actions(task: str, object_info, tip_offset: float, T_world_obj, T_sta
     """float32[T, 7] EE-frame actions of ``task`` (see ``expert_segments``) at period ``control_dt`` (s)."""
     return segments_to_actions(T_start, expert_segments(task, object_info, tip_offset, T_world_obj, T_start, cfg),
                                control_dt, cfg)
+
+
+MULTI_EXPERT_TASKS = ("mug_coaster", "drawer_button")
+PLACE_DROP = 0.003   # m: the mug is let go this far above the coaster's mat
+
+
+def _lift(T, dz):
+    T = np.array(T, np.float64, copy=True)
+    T[2, 3] += dz
+    return T
+
+
+def multi_expert_plan(task: str, infos: dict, T_world_obj: dict, tip_offset: float, T_start,
+                      cfg: ExpertConfig = ExpertConfig()) -> list:
+    """The scripted interaction of multi-step task ``task`` (``MULTI_EXPERT_TASKS``; ``arj.sim.multi``) as a list
+    of ``(object name, X_start float64[4, 4], [Segment, ...])`` per step, for objects ``infos`` (name ->
+    ``ObjectInfo``) at the TRUE poses ``T_world_obj`` (name -> float[4, 4]), starting at TCP pose ``T_start``.
+    Step k's goals start at its ``X_start``; the demonstrator's transit from the end of step k - 1 to ``X_start``
+    of step k is the straight move ``segments_to_actions`` makes towards it (step 0 starts at ``T_start``):
+
+    * ``mug_coaster``: (mug) the ``mug`` expert: over the handle, down, squeeze, lift 12 cm; (coaster) from above
+      the spot where the mug's centre is over the mat's centre at the carry height: settle, lower the mug to
+      ``PLACE_DROP`` above the mat, open, rise 10 cm, hold.
+    * ``drawer_button``: (drawer) the ``drawer`` expert (pull the bottom drawer 20 cm), then open and rise to the
+      travel height above the cabinet; (button) from above the button's cap at that height: close, down onto
+      the cap, push, hold."""
+    if task not in MULTI_EXPERT_TASKS:
+        raise ValueError(f"task={task!r}: expected one of {MULTI_EXPERT_TASKS}")
+    T_start = np.asarray(T_start, np.float64)
+    hold = lambda T, g: Segment(T, g, cfg.hold_s)  # noqa: E731
+    if task == "mug_coaster":
+        mug, coaster = infos["mug"], infos["coaster"]
+        s1 = expert_segments("mug", mug, tip_offset, T_world_obj["mug"], T_start, cfg)
+        carry_z = float(s1[-1].T_goal[2, 3])
+        T_mug = np.asarray(T_world_obj["coaster"], np.float64) @ coaster.ee_pose("place") @ np.diag([1.0, -1, -1, 1])
+        T_mug = _lift(T_mug, PLACE_DROP)                      # the mug's frame over the mat (z up, yaw of the mat)
+        put = T_mug @ mug.ee_pose("grasp")
+        X2 = _above(put, carry_z)
+        s2 = [hold(X2, 1.0), Segment(put, 1.0), Segment(put, 0.0, cfg.squeeze_s), Segment(_lift(put, 0.10), 0.0),
+              hold(_lift(put, 0.10), 0.0)]
+        return [("mug", T_start, s1), ("coaster", X2, s2)]
+    drawer, button = infos["drawer"], infos["button"]
+    s1 = expert_segments("drawer", drawer, tip_offset, T_world_obj["drawer"], T_start, cfg)
+    pulled = s1[-1].T_goal
+    travel = drawer.height + cfg.travel_clearance + tip_offset
+    s1 = s1 + [Segment(pulled, 0.0, cfg.squeeze_s), Segment(_above(pulled, travel), 0.0)]
+    Tb = np.asarray(T_world_obj["button"], np.float64)
+    touch = _at(Tb, button, "press", dz=tip_offset + 0.002)
+    pushed = _at(Tb, button, "press", dz=tip_offset - cfg.press_depth)
+    X2 = _above(touch, travel)
+    s2 = [Segment(X2, 1.0, cfg.squeeze_s), Segment(touch, 1.0), Segment(pushed, 1.0), hold(pushed, 1.0)]
+    return [("drawer", T_start, s1), ("button", X2, s2)]
+
+
+def multi_expert_actions(plan: list, control_dt: float, cfg: ExpertConfig = ExpertConfig()):
+    """The whole action stream of a ``multi_expert_plan``: ``(actions float32[T, 7], begins [S], steps [S])``
+    with step k's rows ``actions[begins[k]:begins[k] + steps[k]]``; the rows in between are the transits (a
+    straight move, gripper command of the step that ends, to the next step's ``X_start``)."""
+    rows, begins, steps = [], [], []
+    T = np.asarray(plan[0][1], np.float64)
+    n = 0
+    for k, (_, X, goals) in enumerate(plan):
+        if k > 0:
+            g = float(plan[k - 1][2][-1].g)
+            tr = segments_to_actions(T, [Segment(np.asarray(X, np.float64), g)], control_dt, cfg)
+            rows.append(tr)
+            n += tr.shape[0]
+        a = segments_to_actions(np.asarray(X, np.float64), goals, control_dt, cfg)
+        begins.append(n)
+        steps.append(a.shape[0])
+        rows.append(a)
+        n += a.shape[0]
+        T = np.asarray(goals[-1].T_goal, np.float64)
+    return np.concatenate(rows, 0).astype(np.float32), begins, steps

@@ -181,7 +181,9 @@ class LiveResult(NamedTuple):
     looked_again: bool [K] the scenes that were unsure after the explorer and got the scripted scan too (``LiveConfig.look_again``;
     their ``frames_used`` counts both, their ``v_live`` is V of the merged map); peak_ratio: float [K] the map
     search's second-placement score ratio (``arj.align.Alignment.peak_ratio``; 0 with the window search);
-    search: ``"window"`` or ``"map"``, the search that ran.
+    search: ``"window"`` or ``"map"``, the search that ran; final: the batched ``mjx.Data`` [K] after the replay
+    (a refused scene: the state it was given, nothing executed) -- where the next step of a multi-step task
+    starts (``arj.imitation.segments``).
     """
 
     poses: np.ndarray
@@ -204,6 +206,7 @@ class LiveResult(NamedTuple):
     looked_again: np.ndarray
     peak_ratio: np.ndarray = None
     search: str = "window"
+    final: object = None
 
 
 def live_spec(scene, cfg: LiveConfig = LiveConfig()) -> HeightmapSpec:
@@ -230,33 +233,43 @@ def _servo_action(scene, d, T_target, g, v_max, w_max):
     return jnp.concatenate([v, w, jnp.reshape(g, (1,))])
 
 
-@partial(jax.jit, static_argnums=(0, 4))
-def _replay_batch(scene, data, T_target, actions, move_steps, v_max, w_max):
-    g0 = actions[0, 6] if actions.shape[0] else jnp.float32(0.0)
-    n_act = actions.shape[0]
+@partial(jax.jit, static_argnums=0)
+def _replay_batch(scene, model, data, T_target, actions, n_act, move_steps, v_max, w_max):
+    # the model's arrays are an argument and the trip count a loop bound, not constants: scenes of one structure
+    # (another workspace side, camera, demo length) share one compiled program (arj.sim.physics.replay_shapes)
+    scene = sim.with_mjx_model(scene, model)
+    g0 = actions[0, 6]   # padded rows are zeros: no actions -> fingers open
 
     def one(d, T):
-        def body(d, k):
+        def body(k, d):
             servo = _servo_action(scene, d, T, g0, v_max, w_max)
-            a = jnp.where(k < move_steps, servo, actions[jnp.clip(k - move_steps, 0, max(n_act - 1, 0))])
-            d = sim.step(scene, d, a)
-            return d, None
+            a = jnp.where(k < move_steps, servo, actions[jnp.clip(k - move_steps, 0, jnp.maximum(n_act - 1, 0))])
+            return sim.step(scene, d, a)
 
-        d, _ = jax.lax.scan(body, d, jnp.arange(move_steps + n_act))
-        return d
+        return jax.lax.fori_loop(0, move_steps + n_act, body, d)
 
     return jax.vmap(one)(data, T_target)
 
 
 def replay(scene, data, T_start, actions, cfg: LiveConfig = LiveConfig()):
     """Servo the TCP of K scenes (batched ``data``) to ``T_start`` float[K, 4, 4] in ``cfg.move_steps``
-    control periods, then replay ``actions`` float[T, 7] open-loop. Returns the batched final ``mjx.Data``."""
+    control periods, then replay ``actions`` float[T, 7] open-loop. Returns the batched final ``mjx.Data``.
+
+    Runs as one compiled program per scene structure and padded size (``arj.sim.physics.replay_shapes``: at
+    least 4 scenes, T padded to a multiple of 32 rows that are never executed), so the demo check (K = 1),
+    live batches of up to 4 scenes and demos of other lengths reuse one compile; the padded scenes are copies
+    of the last one and are dropped."""
     actions = sim.check_action(actions)
     if actions.ndim != 2:
         raise ValueError(f"actions.shape={tuple(actions.shape)}: expected (T, 7)")
     T_start = jnp.asarray(T_start, jnp.float32)
-    return _replay_batch(scene, data, T_start, actions, int(cfg.move_steps), jnp.float32(cfg.v_max),
-                         jnp.float32(cfg.w_max))
+    k, n_act = int(T_start.shape[0]), int(actions.shape[0])
+    k_pad, t_pad = sim.replay_shapes(k, n_act, data)
+    acts = jnp.zeros((t_pad, 7), jnp.float32).at[:n_act].set(actions)
+    final = _replay_batch(scene, sim.model_for(scene, data), sim.pad_scenes(data, k_pad), sim.pad_scenes(T_start, k_pad),
+                          acts, jnp.int32(n_act), jnp.int32(cfg.move_steps), jnp.float32(cfg.v_max),
+                          jnp.float32(cfg.w_max))
+    return final if k_pad == k else jax.tree_util.tree_map(lambda a: a[:k], final)
 
 
 class ReplayTrajectory(NamedTuple):
@@ -380,8 +393,9 @@ def record_demo(scene, task: str, cfg: LiveConfig = LiveConfig(), expert: Expert
     return demo, out
 
 
-def _check_outcome(scene, task, data, T_start, actions, cfg):
-    """Replay from T_start in each scene; returns (success[K], pos_err_mm[K], yaw_err_deg[K]) as NumPy."""
+def _check_outcome(scene, task, data, T_start, actions, cfg, with_final: bool = False):
+    """Replay from T_start in each scene; returns (success[K], pos_err_mm[K], yaw_err_deg[K]) as NumPy, and the
+    batched final ``mjx.Data`` too when ``with_final``."""
     final = replay(scene, data, T_start, actions, cfg)
     T_ee = jax.vmap(lambda d: sim.ee_pose(scene, d))(final)
     T_ref = jax.vmap(lambda d: sim.reach_reference(scene, d))(final)
@@ -390,6 +404,8 @@ def _check_outcome(scene, task, data, T_start, actions, cfg):
         ok = reach_success(pos, yaw)
     else:
         ok = jax.vmap(lambda d: sim.task_success(scene, d))(final)
+    if with_final:
+        return np.asarray(ok), np.asarray(pos), np.asarray(yaw), final
     return np.asarray(ok), np.asarray(pos), np.asarray(yaw)
 
 
@@ -544,16 +560,19 @@ def _timed_align(abank: AlignBank, h_lives):
 
 
 def _layout(poses: np.ndarray, devices: int):
-    """``(put, poses)``: for ``devices`` = 1 the identity and ``poses`` as given; else ``poses`` padded to a
-    multiple of the device count and ``put`` laying a batched pytree's leading axis over those devices."""
+    """``(put, poses)``: on one device the identity and ``poses`` padded to at least
+    ``arj.sim.physics.MIN_SCENES`` scenes (copies of the last: one compiled live phase serves every K up to
+    that, as one replay serves the demo check); on several, ``poses`` padded to a multiple of the device count
+    and ``put`` laying a batched pytree's leading axis over those devices."""
     if isinstance(devices, bool) or not isinstance(devices, (int, np.integer)) or devices < 0:
         raise ValueError(f"LiveConfig.devices={devices!r}: expected 0 (every device) or a device count >= 1")
+    one = (lambda tree: tree), parallel.pad_leading(poses, sim.replay_shapes(poses.shape[0], 0)[0])
     if int(devices) == 1:
-        return (lambda tree: tree), poses
+        return one
     mesh = parallel.make_mesh(int(devices), "scenes")
     n = int(mesh.devices.size)
     if n == 1:
-        return (lambda tree: tree), poses
+        return one
     return parallel.shard_leading(mesh), parallel.pad_leading(poses, parallel.padded_size(poses.shape[0], n))
 
 
@@ -606,7 +625,8 @@ _NO_STOP = 2 ** 30   # V(h_demo) handed to an explorer that must use its whole b
 
 def align_and_repeat(scene, demo: Demo, poses, task: str, cfg: LiveConfig = LiveConfig(),
                      abank: AlignBank | None = None, explore_poses=None, explorer=None,
-                     sensing: SensingConfig | None = None, distractor_poses=None, demo_mask=None) -> LiveResult:
+                     sensing: SensingConfig | None = None, distractor_poses=None, demo_mask=None,
+                     data=None) -> LiveResult:
     """The live phase in K scenes at once (see the module docstring).
 
     Args:
@@ -636,6 +656,10 @@ def align_and_repeat(scene, demo: Demo, poses, task: str, cfg: LiveConfig = Live
         within ``cfg.max_peak_ratio`` of the best or the best scores below ``cfg.min_match_score``.
       demo_mask: None or bool[rows, cols] the object of interaction in ``h_demo`` (e.g. ``scene_object_mask``);
         given, the map search runs.
+      data: None (each scene built from ``poses`` and ``distractor_poses``) or the batched ``mjx.Data`` [K] to
+        start from -- e.g. ``LiveResult.final`` of the previous step of a multi-step task
+        (``arj.imitation.segments``): explored, aligned and replayed as it is; ``poses`` then only label the
+        result. Not with ``distractor_poses``.
     Returns a ``LiveResult``.
     """
     if explorer is not None and explore_poses is not None:
@@ -661,7 +685,13 @@ def align_and_repeat(scene, demo: Demo, poses, task: str, cfg: LiveConfig = Live
     search = _search_of(cfg, abank, dp, demo_mask)
     put, poses = _layout(poses, cfg.devices)
     check_demo_period(scene, demo)
-    if dp is None:
+    if data is not None:
+        if dp is not None:
+            raise ValueError("data and distractor_poses are both given: expected at most one of them")
+        if np.shape(data.qpos)[:1] != (K,):
+            raise ValueError(f"data.qpos.shape={tuple(np.shape(data.qpos))}: expected ({K}, nq), one state per pose")
+        data = put(jax.tree_util.tree_map(lambda a: jnp.asarray(_pad_scenes(np.asarray(a), poses.shape[0])), data))
+    elif dp is None:
         data = put(sim.live_data(scene, jnp.asarray(poses)))
     else:
         data = put(sim.live_data(scene, jnp.asarray(poses), jnp.asarray(_pad_scenes(dp, poses.shape[0]))))
@@ -677,7 +707,7 @@ def align_and_repeat(scene, demo: Demo, poses, task: str, cfg: LiveConfig = Live
         hm, used, v_trace = explorer(scene, data, demo._replace(v_demo=_NO_STOP) if map_search else demo,
                                      cfg.area_tolerance)
     al, align_s = _timed_align(abank, hm.height)
-    align_ms = align_s * 1000.0 / poses.shape[0]
+    align_ms = align_s * 1000.0 / K   # per scene asked for (padded scenes cost time too)
     v_live = v_trace[jnp.arange(poses.shape[0]), used - 1]
     hm, al, used, v_live, again = _look_again(scene, data, demo, abank, cfg, explorer is not None, hm, al, used,
                                               v_live, sensing)
@@ -691,8 +721,10 @@ def align_and_repeat(scene, demo: Demo, poses, task: str, cfg: LiveConfig = Live
     a_pos, a_yaw = _pose_error(T_start, matmul(T_true, X))
     # refused scenes do not act: they get their own start pose as target and the outcome is masked
     T_start = jnp.where(refused[:, None, None], jax.vmap(lambda d: sim.ee_pose(scene, d))(data), T_start)
-    ok, pos, yaw = _check_outcome(scene, task, data, T_start, demo.actions, cfg)
+    ok, pos, yaw, final = _check_outcome(scene, task, data, T_start, demo.actions, cfg, with_final=True)
     refused = np.asarray(refused)
+    final = jax.tree_util.tree_map(   # a refused scene did not act: it keeps the state it was given
+        lambda a, b: jnp.where(jnp.asarray(refused).reshape((-1,) + (1,) * (a.ndim - 1)), a, b), data, final)
 
     def cut(a):  # host copy of the K real scenes (drops the padding of a multi-device layout)
         return np.asarray(a)[:K]
@@ -703,4 +735,4 @@ def align_and_repeat(scene, demo: Demo, poses, task: str, cfg: LiveConfig = Live
                       score=cut(al.score), dyaw_deg=cut(al.dyaw_deg), T=cut(al.T), scores=cut(al.scores),
                       angles_deg=np.asarray(al.angles_deg[0]), h_live=cut(hm.height),
                       align_ms_per_scene=float(align_ms), looked_again=cut(again), peak_ratio=cut(al.peak_ratio),
-                      search=search)
+                      search=search, final=jax.tree_util.tree_map(lambda a: a[:K], final))

@@ -2,7 +2,8 @@
 
 Modules: ``objects`` (MjSpec object builders + metadata), ``scene`` (scene construction, live-scene
 sampling), ``gripper`` (gripper model, kinematic pose setter, velocity / pose-target control),
-``physics`` (batched stepping helpers), ``clutter`` (distractor objects and their placement), ``tasks``
+``physics`` (batched stepping helpers), ``clutter`` (distractor objects and their placement), ``multi``
+(scenes of several interacting objects for multi-step tasks, ``from arj.sim import multi``), ``tasks``
 (success checks), ``scan`` (scripted scan, ground-truth
 orthographic render), ``camera`` (batched pure-JAX depth camera).
 
@@ -27,7 +28,8 @@ from arj.sim.tasks import (ReachError, button_depression, button_pressed, drawer
 from arj.sim.scan import (Scan, default_scan_height, default_scan_poses, fuse_scan, ortho_heightmap, render_views,
                           scan, scan_poses)
 from arj.sim.camera import DepthRender, render_depth, render_depth_scenes
-from arj.sim.physics import batched_move_to_pose, batched_rollout, batched_step, make_batched_step
+from arj.sim.physics import (batched_move_to_pose, batched_rollout, batched_step, make_batched_step, model_for,
+                             pad_scenes, replay_shapes, with_mjx_model)
 
 __all__ = [
     "OBJECT_NAMES", "REACH_OBJECTS", "TASK_OBJECTS", "DistractorInfo", "ObjectInfo", "add_object", "object_info",
@@ -46,5 +48,6 @@ __all__ = [
     "Scan", "default_scan_height", "default_scan_poses", "fuse_scan", "ortho_heightmap", "render_views", "scan",
     "scan_poses",
     "DepthRender", "render_depth", "render_depth_scenes",
-    "batched_move_to_pose", "batched_rollout", "batched_step", "make_batched_step",
+    "batched_move_to_pose", "batched_rollout", "batched_step", "make_batched_step", "model_for", "pad_scenes",
+    "replay_shapes", "with_mjx_model",
 ]

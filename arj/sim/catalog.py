@@ -4,10 +4,22 @@ from __future__ import annotations
 
 import mujoco
 
-from arj.sim import mesh_objects
-from arj.sim.objects import _BUILDERS, EXTRA_OBJECTS, OBJECT_NAMES, ObjectInfo
+from arj.sim import assets, mesh_objects
+from arj.sim.objects import _BUILDERS, EXTRA_OBJECTS, OBJECT_NAMES, TASK_OBJECTS, ObjectInfo
 
-__all__ = ["is_object_name", "check_name", "add_object", "object_info", "object_label"]
+__all__ = ["is_object_name", "check_name", "add_object", "object_info", "object_label", "task_of"]
+
+
+def task_of(name) -> str | None:
+    """The task object of Table 5.2 that object ``name`` is (``"button"``, ``"mug"``, ``"drawer"``), or None: a
+    built-in task object is itself; the bundled mesh mug ``arj:mug`` (``arj.sim.assets``) is a ``"mug"``, with
+    the built-in mug's frames, grasp geoms and success check."""
+    if not isinstance(name, str):
+        return None
+    if name in TASK_OBJECTS:
+        return name
+    path = name.partition("?")[0]
+    return assets.task_of(path) if assets.is_bundled_path(path) else None
 
 
 def is_object_name(name, allowed=None) -> bool:
@@ -25,8 +37,8 @@ def check_name(name):
     if mesh_objects.is_mesh_name(name):
         mesh_objects.parse_mesh_name(name)  # malformed options raise here; the file is read by object_info
         return
-    raise ValueError(f"object_name={name!r}: expected one of {OBJECT_NAMES + EXTRA_OBJECTS} or a mesh file path "
-                     f"ending in {mesh_objects.MESH_SUFFIXES}")
+    raise ValueError(f"object_name={name!r}: expected one of {OBJECT_NAMES + EXTRA_OBJECTS}, a bundled object "
+                     f"({', '.join(assets.BUNDLED_NAMES)}) or a mesh file path ending in {mesh_objects.MESH_SUFFIXES}")
 
 
 def add_object(spec: mujoco.MjSpec, name: str, prefix: str = "obj") -> ObjectInfo:

@@ -338,6 +338,11 @@ def _advance(scene, data, q0, q1, g):
     f = finger_target(g, scene.info.gripper)
     model = scene.mjx_model
     hold = ids.obj_root_qpos
+    hold_dof = ids.obj_root_dof
+    if ids.extra_root_qpos:   # several interacting objects (arj.sim.multi): every planar root is held, sorted
+        order = np.argsort(np.asarray(hold + ids.extra_root_qpos))
+        hold = tuple(int(v) for v in np.asarray(hold + ids.extra_root_qpos)[order])
+        hold_dof = tuple(int(v) for v in np.asarray(ids.obj_root_dof + ids.extra_root_dof)[order])
     root = data.qpos[_ix(hold)] if hold else None
 
     def body(i, d):
@@ -345,7 +350,7 @@ def _advance(scene, data, q0, q1, g):
         ctrl = d.ctrl.at[_ix(ids.arm_act)].set(target).at[_ix(ids.finger_act)].set(f)
         d = mjx.step(model, d.replace(ctrl=ctrl, qfrc_applied=ff))
         if hold:  # articulated object's planar root: re-impose its pose (see arj.sim.scene)
-            d = d.replace(qpos=d.qpos.at[_ix(hold)].set(root), qvel=d.qvel.at[_ix(ids.obj_root_dof)].set(0.0))
+            d = d.replace(qpos=d.qpos.at[_ix(hold)].set(root), qvel=d.qvel.at[_ix(hold_dof)].set(0.0))
         return d
 
     data = lax.fori_loop(0, n, body, data)

@@ -7,6 +7,10 @@ A mesh object is named by its file path, optionally followed by options in URL-q
     "scan.ply?scale=0.001&up=y&kind=free"      # millimetre file, y up, free-jointed (rests on the table)
     "mug.obj?size=0.12&reach=0.01,0,0.16,0.5&rgba=0.8,0.2,0.2,1"
 
+A bundled object (``arj.sim.assets``: ``"gr:kettle"``, ``"gr:microwave?size=0.15"``, ``"arj:mug"``) is a mesh
+object too: its path is its name, its triangles come from the asset package instead of a file, and every option
+applies (``arj:mug``: only ``reach`` and ``rgba``).
+
 The name is the whole object description, so it travels through the studies as an object name does
 (``make_scene(name)``, ``sample_live_poses(key, n, name)``, ``ReachConfig.objects``) and ``ObjectInfo.name`` is
 that string. Options (docs/objects.md):
@@ -51,6 +55,7 @@ from typing import NamedTuple
 import mujoco
 import numpy as np
 
+from arj.sim import assets
 from arj.sim.objects import (BIT_SUPPORT, BIT_TABLE, GROUP_OBJECT, ObjectInfo, add_material)
 
 __all__ = ["MESH_SUFFIXES", "MAX_TRIANGLES", "MAX_HEIGHT", "MIN_SIZE", "REACH_CLEARANCE", "HULL_MAX_VERTICES",
@@ -76,6 +81,14 @@ class MeshFileError(ValueError):
     """A mesh object's file or options are unusable; the message names the file and the problem."""
 
 
+def _asset(fn, *args):
+    """``fn(*args)`` of ``arj.sim.assets``, its ``AssetError`` raised as a ``MeshFileError`` (same message)."""
+    try:
+        return fn(*args)
+    except assets.AssetError as e:
+        raise MeshFileError(str(e)) from None
+
+
 @dataclasses.dataclass(frozen=True)
 class MeshOptions:
     """A parsed mesh object name (hashable). path: the file as written in the name; size (m) / scale: see the
@@ -99,7 +112,8 @@ class MeshModel(NamedTuple):
     hull_faces: int32[Fh, 3]: its convex hull (m); half_extents: (hx, hy) m of the footprint rectangle;
     radius: m, largest distance of a vertex from the z axis; height: m, top above the table; scale: the factor
     applied to the file's units; rgba: the colour; source_triangles: triangles in the file; closed: every
-    edge shared by exactly two triangles.
+    edge shared by exactly two triangles; origin: (x, y) m, where the source's own frame origin lies in the object
+    frame (after scaling; the bundled ``arj:mug`` places its collision primitives by it).
     """
 
     vertices: np.ndarray
@@ -113,6 +127,7 @@ class MeshModel(NamedTuple):
     rgba: tuple
     source_triangles: int
     closed: bool
+    origin: tuple = (0.0, 0.0)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -124,11 +139,14 @@ def _split(name: str):
 
 
 def is_mesh_name(name) -> bool:
-    """True when ``name`` is a string whose path part (before any ``?``) ends in .obj, .stl or .ply (any case).
-    Says nothing about whether the file exists (``load_mesh`` does)."""
+    """True when ``name`` is a string whose path part (before any ``?``) ends in .obj, .stl or .ply (any case),
+    or names a bundled object (``gr:<name>``, ``arj:mug``: ``arj.sim.assets``; known or not -- an unknown one is
+    refused by ``parse_mesh_name``). Says nothing about whether the file exists (``load_mesh`` does)."""
     if not isinstance(name, str):
         return False
     path, _ = _split(name)
+    if assets.is_bundled_path(path):
+        return True
     return path.strip().lower().endswith(MESH_SUFFIXES) and len(path.strip()) > 4
 
 
@@ -150,6 +168,7 @@ def parse_mesh_name(name: str) -> MeshOptions:
         raise MeshFileError(f"object name {name!r}: expected a mesh file path ending in one of {MESH_SUFFIXES}")
     path, query = _split(name)
     path = path.strip()
+    bundled = _asset(assets.bundled, path) if assets.is_bundled_path(path) else None  # unknown names raise here
     opts = {}
     for item in filter(None, query.split("&")):
         key, eq, val = item.partition("=")
@@ -182,6 +201,13 @@ def parse_mesh_name(name: str) -> MeshOptions:
             opts[key] = rgba
     if "size" in opts and "scale" in opts:
         raise MeshFileError(f"mesh object {name!r}: give size (longest footprint side, m) or scale, not both")
+    if bundled is not None and bundled.name == assets.MUG_NAME:
+        bad = sorted(set(opts) - {"reach", "rgba", "kind"})
+        if bad or opts.get("kind", "free") != "free":
+            raise MeshFileError(f"mesh object {name!r}: arj:mug is free-jointed at its built size (its collision "
+                                f"primitives are fitted to the mesh); options {bad or ['kind=mocap']} are not "
+                                "allowed (reach and rgba are)")
+        opts["kind"] = "free"
     if "mass" in opts and opts.get("kind", "mocap") != "free":
         raise MeshFileError(f"mesh object {name!r}: option mass needs kind=free (a mocap object has no dynamics)")
     return MeshOptions(path=path, **opts)
@@ -413,12 +439,33 @@ def _hull(V):
     return hv, hf.astype(np.int32)
 
 
+def _bundled_source(opts: MeshOptions):
+    """Vertices, faces, colour, source triangles and closedness of a bundled object: its parts, each cleaned
+    alone and then concatenated (parts that touch are not welded into non-manifold edges)."""
+    b = _asset(assets.bundled, opts.path)
+    parts = _asset(assets.bundled_parts, opts.path)
+    Vs, Fs, closed, n_src, off = [], [], True, 0, 0
+    for V, F in parts:
+        n_src += int(F.shape[0])
+        V, F, c = _clean(np.asarray(V, np.float64), np.asarray(F, np.int64), f"{opts.path} (a part)")
+        Vs.append(V)
+        Fs.append(F.astype(np.int64) + off)
+        off += V.shape[0]
+        closed = closed and c
+    return np.concatenate(Vs, 0), np.concatenate(Fs, 0).astype(np.int32), b.rgba, n_src, closed
+
+
 @functools.lru_cache(maxsize=32)
 def _load_cached(opts: MeshOptions, resolved: str, stamp: tuple) -> MeshModel:
     shown = opts.path
-    V, F, rgba_file = _read(Path(resolved), shown)
-    n_src = int(F.shape[0])
-    V, F, closed = _clean(V, F, shown)
+    if assets.is_bundled_path(opts.path):
+        V, F, rgba_file, n_src, closed = _bundled_source(opts)
+        if opts.size is None and opts.scale is None and opts.path != assets.MUG_NAME:
+            opts = dataclasses.replace(opts, size=_asset(assets.bundled, opts.path).size)
+    else:
+        V, F, rgba_file = _read(Path(resolved), shown)
+        n_src = int(F.shape[0])
+        V, F, closed = _clean(V, F, shown)
     if opts.up == "y":  # the file's +y becomes +z (rotation by +90 deg about x): (x, y, z) -> (x, -z, y)
         V = np.stack([V[:, 0], -V[:, 2], V[:, 1]], 1)
     lo, hi = V.min(0), V.max(0)
@@ -427,7 +474,8 @@ def _load_cached(opts: MeshOptions, resolved: str, stamp: tuple) -> MeshModel:
         what = "flat (no height)" if side > 0 else "a vertical sheet or line (no footprint)"
         raise _err(shown, f"is {what} with z up{' after up=y' if opts.up == 'y' else ''}: not a table-top object")
     scale = opts.size / side if opts.size is not None else (opts.scale if opts.scale is not None else 1.0)
-    V = (V - np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]])) * scale
+    centre = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]])
+    V = (V - centre) * scale
     # what MuJoCo will store (float32) decides the extents the scene relies on
     V32 = V.astype(np.float32).astype(np.float64)
     hx, hy = (float(v) for v in np.abs(V32[:, :2]).max(0))
@@ -439,14 +487,15 @@ def _load_cached(opts: MeshOptions, resolved: str, stamp: tuple) -> MeshModel:
         raise _err(shown, f"is {height:.4g} m tall (scale {scale:.4g}), taller than {MAX_HEIGHT} m (the gripper "
                           "starts 0.5 m above the table): give a smaller size or scale (?size=... or ?scale=...; "
                           "a file in mm needs ?scale=0.001), or up=y for a y-up file")
-    if opts.kind == "free":
+    if opts.kind == "free" and opts.path != assets.MUG_NAME:  # arj:mug stands on its support box
         hv, hf = _hull(V)
     else:  # a mocap object has no support geom
         hv, hf = np.zeros((0, 3)), np.zeros((0, 3), np.int32)
     ro = lambda a: (a.setflags(write=False), a)[1]  # noqa: E731
     return MeshModel(vertices=ro(V), faces=ro(F), hull_vertices=ro(hv), hull_faces=ro(hf), half_extents=(hx, hy),
                      radius=float(np.hypot(V32[:, 0], V32[:, 1]).max()), height=height, scale=float(scale),
-                     rgba=opts.rgba or rgba_file, source_triangles=n_src, closed=closed)
+                     rgba=opts.rgba or rgba_file, source_triangles=n_src, closed=closed,
+                     origin=(float(-centre[0] * scale), float(-centre[1] * scale)))
 
 
 def load_mesh(name: str | MeshOptions) -> MeshModel:
@@ -454,6 +503,10 @@ def load_mesh(name: str | MeshOptions) -> MeshModel:
     docstring for the frame and the checks. Cached per (options, resolved path, file modification time and
     size): a changed file is read again. ``MeshFileError`` names the file and the problem."""
     opts = name if isinstance(name, MeshOptions) else parse_mesh_name(name)
+    if assets.is_bundled_path(opts.path):  # the asset package's folder: a reinstall is a new version
+        b = _asset(assets.bundled, opts.path)
+        where = "" if b.name == assets.MUG_NAME else str(_asset(assets.kitchen_dir, b.name))
+        return _load_cached(opts, where, ("bundled",))
     p = Path(os.path.expanduser(opts.path))
     try:
         st = p.stat()
@@ -475,6 +528,14 @@ def _reach_frame(opts: MeshOptions, mm: MeshModel) -> tuple:
 def _info(name: str, opts: MeshOptions, mm: MeshModel, prefix: str) -> ObjectInfo:
     hx, hy = mm.half_extents
     free = opts.kind == "free"
+    if opts.path == assets.MUG_NAME:  # the built-in mug's frames and task parameters, at the cup axis
+        frames, task_params = assets.mug_frames_params(mm.height, mm.origin)
+        if opts.reach is not None:
+            frames = (("reach", tuple(float(v) for v in opts.reach)),) + frames[1:]
+        params = (("rest_z", 0.0), ("scale", mm.scale), ("triangles", float(mm.faces.shape[0]))) + task_params
+        return ObjectInfo(name=name, root_body=prefix, kind="free", half_extents=(hx + 1e-4, hy + 1e-4),
+                          radius=mm.radius + 1e-4, height=mm.height, joints=(f"{prefix}_free",), frames=frames,
+                          params=params, geom_prefix=prefix)
     if free and mm.hull_faces.shape[0] == 0:
         raise _err(opts.path, "spans no volume (all its points lie in one plane): kind=free needs a solid to rest "
                               "on the table; use the default kind=mocap")
@@ -511,7 +572,9 @@ def add_mesh_object(spec: mujoco.MjSpec, name: str, prefix: str = "obj") -> Obje
     rgba = list(mm.rgba)
     body.add_geom(name=f"{prefix}_mesh", type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"{prefix}_mesh", rgba=rgba,
                   material=add_material(spec, rgba), group=GROUP_OBJECT, contype=0, conaffinity=0, density=0.0)
-    if free:
+    if opts.path == assets.MUG_NAME:
+        assets.add_mug_collision(spec, body, prefix, mm.origin)
+    elif free:
         hull = spec.add_mesh(name=f"{prefix}_hull", uservert=mm.hull_vertices.ravel().tolist(),
                              userface=mm.hull_faces.ravel().tolist())
         hull.maxhullvert = HULL_MAX_VERTICES

@@ -61,8 +61,9 @@ REACH_OBJECTS = ("mug", "camera", "kettle", "shoe")
 TASK_OBJECTS = ("button", "mug", "drawer")
 OBJECT_NAMES = ("mug", "camera", "kettle", "shoe", "drawer", "button", "peg")
 # built-in objects outside the studies' tables: "can" (cylinders; rotationally symmetric seen from above, so
-# the alignment refuses it -- docs/objects.md)
-EXTRA_OBJECTS = ("can",)
+# the alignment refuses it -- docs/objects.md) and "coaster" (a flat mat with a tab: the multi-step tasks put a mug
+# down on it, docs/multistep.md)
+EXTRA_OBJECTS = ("can", "coaster")
 OBJECT_NAME_HELP = "a built-in object name or a mesh file path (.obj, .stl, .ply; options: docs/objects.md)"
 DEFAULT_WORKSPACE = {"drawer": 1.0}  # m; every other object: 0.5
 
@@ -478,8 +479,34 @@ def _can(spec, prefix):
     )
 
 
+COASTER_HALF = 0.065      # m, half side of the coaster's square mat
+COASTER_T = 0.012         # m, mat thickness: its top, where a mug is put down
+COASTER_TAB = (0.025, 0.015, 0.012)   # half sizes of the raised tab on the mat's -y edge (breaks its symmetry)
+
+
+def _coaster(spec, prefix):
+    """A coaster (multi-step tasks, ``arj.sim.multi``): a square mat 13 cm a side and 12 mm thick with a raised
+    tab on its -y edge, so that seen from above it has one yaw only. A mocap body; the mat collides with the
+    supports of free objects (a mug put down rests on it) and with the fingers."""
+    b = _Builder(spec, prefix)
+    body = _root(spec, prefix, "mocap")
+    cork, tab = (0.62, 0.45, 0.28, 1.0), (0.3, 0.22, 0.15, 1.0)
+    h, t = COASTER_HALF, COASTER_T
+    b.geom(body, _BOX, (h, h, t / 2), pos=(0, 0, t / 2), rgba=cork, name=f"{prefix}_mat", contype=BIT_TABLE,
+           conaffinity=0, friction=(1.0, 0.005, 0.0001))
+    tx, ty, tz = COASTER_TAB
+    b.geom(body, _BOX, (tx, ty, tz), pos=(0.0, -h - ty, tz), rgba=tab)
+    hy = h + 2 * ty
+    return ObjectInfo(
+        name="coaster", root_body=prefix, kind="mocap", half_extents=(h, hy),
+        radius=max(math.hypot(h, h), math.hypot(tx, hy)), height=2 * tz, joints=(),
+        frames=(("reach", (0.0, 0.0, 0.08, 0.0)), ("place", (0.0, 0.0, t, 0.0))),
+        params=(("top", t), ("mat_half", h)), geom_prefix=prefix,
+    )
+
+
 _BUILDERS = {"mug": _mug, "camera": _camera, "kettle": _kettle, "shoe": _shoe, "drawer": _drawer,
-             "button": _button, "peg": _peg, "can": _can}
+             "button": _button, "peg": _peg, "can": _can, "coaster": _coaster}
 
 
 def add_distractors(spec: mujoco.MjSpec, n: int, seed: int = 0, prefix: str = "distractor") -> tuple:

@@ -3,19 +3,28 @@
 Physics is ``mjx.step`` (Euler, 5 ms timestep by default, ``GripperConfig.n_substeps`` substeps per
 0.05 s control period) inside ``arj.sim.gripper.step``; here it is vmapped over scenes (a batched
 ``mjx.Data``, e.g. from ``arj.sim.scene.live_data``) and rolled out with ``lax.scan``. The scene is a
-static argument (hashed by identity), so each scene compiles once per batch shape; with JAX's persistent
-compilation cache (``arj.jaxcache``) later processes reuse the compiled code.
+static argument (hashed by identity) and its ``mjx.Model`` a traced argument (``with_mjx_model``): the model's
+numbers are inputs of the compiled program, not constants in it, so scenes of one structure (the same objects
+and gripper in another workspace, with another camera) compile to the same program, and JAX's persistent
+compilation cache (``arj.jaxcache``) serves the second one, in this process or a later one.
+``replay_shapes`` / ``pad_scenes``: the padded batch sizes that let one compiled replay serve several K and T.
 """
 from __future__ import annotations
 
+import dataclasses
 from functools import partial
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from arj.sim import gripper as _gr
 
-__all__ = ["batched_step", "batched_rollout", "batched_move_to_pose", "make_batched_step", "MAX_VMAP", "max_vmap"]
+__all__ = ["batched_step", "batched_rollout", "batched_move_to_pose", "make_batched_step", "MAX_VMAP", "max_vmap",
+           "with_mjx_model", "model_for", "replay_shapes", "pad_scenes", "ACTION_ROWS_MULTIPLE", "MIN_SCENES"]
+
+ACTION_ROWS_MULTIPLE = 32  # replayed action sequences are padded to a multiple of this many rows (never executed)
+MIN_SCENES = 4             # smaller replay batches are padded to this many scenes (copies of the last one)
 
 
 MAX_VMAP = 128  # CPU: scenes per vmapped kernel; larger batches run as lax.map over chunks (see _chunked)
@@ -48,8 +57,54 @@ def _chunked(fn, chunk, *args):
     return jax.tree_util.tree_map(lambda x: x.reshape((n * chunk,) + x.shape[2:])[:k], out)
 
 
+def with_mjx_model(scene, model):
+    """``scene`` with its ``mjx_model`` replaced by ``model`` (e.g. the traced model argument inside a jitted
+    function): the controller and ``mjx.step`` then read the model's arrays from ``model``, and the program
+    compiled for one scene serves every scene of the same structure."""
+    return dataclasses.replace(scene, mjx_model=model)
+
+
+def _sharded(tree) -> bool:
+    leaf = jax.tree_util.tree_leaves(tree)[0]
+    sharding = getattr(leaf, "sharding", None)
+    return sharding is not None and len(getattr(sharding, "device_set", ())) > 1
+
+
+def model_for(scene, data):
+    """``scene.mjx_model`` placed where ``data`` is: replicated over its devices when ``data`` is laid over
+    several (a jitted call's arguments must share devices), else as it is."""
+    if not _sharded(data):
+        return scene.mjx_model
+    sharding = jax.tree_util.tree_leaves(data)[0].sharding
+    replicated = jax.sharding.NamedSharding(sharding.mesh, jax.sharding.PartitionSpec()) \
+        if isinstance(sharding, jax.sharding.NamedSharding) else jax.sharding.SingleDeviceSharding(
+            sorted(sharding.device_set, key=lambda d: d.id)[0])
+    return jax.device_put(scene.mjx_model, replicated)
+
+
+def replay_shapes(k: int, t: int, data=None) -> tuple[int, int]:
+    """``(k_pad, t_pad)``: the padded batch of a physics replay of ``k`` scenes and ``t`` action rows -- at
+    least ``MIN_SCENES`` scenes (``k`` itself when larger, or when ``data`` is laid over several devices: their
+    layout is kept) and ``t`` rounded up to a multiple of ``ACTION_ROWS_MULTIPLE`` (at least one row). The
+    demo check (K = 1), small live batches and demos of similar length then share one compiled replay; a
+    study's K scenes run unpadded."""
+    k_pad = int(k) if (data is not None and _sharded(data)) else max(int(k), MIN_SCENES)
+    t_pad = max(1, -(-int(t) // ACTION_ROWS_MULTIPLE)) * ACTION_ROWS_MULTIPLE
+    return k_pad, t_pad
+
+
+def pad_scenes(tree, n: int):
+    """The batched pytree ``tree`` (leading axis K) padded to ``n`` scenes by repeating its last scene."""
+    k = int(jax.tree_util.tree_leaves(tree)[0].shape[0])
+    if k == n:
+        return tree
+    idx = np.minimum(np.arange(n), k - 1)
+    return jax.tree_util.tree_map(lambda a: jnp.asarray(a)[idx], tree)
+
+
 @partial(jax.jit, static_argnums=0)
-def _bstep(scene, data, actions):
+def _bstep(scene, model, data, actions):
+    scene = with_mjx_model(scene, model)
     return _chunked(lambda d, a: _gr.step(scene, d, a), max_vmap(), data, actions)
 
 
@@ -59,11 +114,12 @@ def batched_step(scene, data, actions):
     a = _gr.check_action(actions)
     if a.ndim != 2:
         raise ValueError(f"actions.shape={tuple(a.shape)}: expected (K, 7)")
-    return _bstep(scene, data, a)
+    return _bstep(scene, model_for(scene, data), data, a)
 
 
 @partial(jax.jit, static_argnums=0)
-def _broll(scene, data, actions):
+def _broll(scene, model, data, actions):
+    scene = with_mjx_model(scene, model)
     return _chunked(lambda d, a: _gr.rollout(scene, d, a), max_vmap(), data, actions)
 
 
@@ -73,11 +129,12 @@ def batched_rollout(scene, data, actions):
     a = _gr.check_action(actions)
     if a.ndim != 3:
         raise ValueError(f"actions.shape={tuple(a.shape)}: expected (K, T, 7)")
-    return _broll(scene, data, a)
+    return _broll(scene, model_for(scene, data), data, a)
 
 
-@partial(jax.jit, static_argnums=(0, 4))
-def _bmove(scene, data, T_target, g, n_steps):
+@partial(jax.jit, static_argnums=(0, 5))
+def _bmove(scene, model, data, T_target, g, n_steps):
+    scene = with_mjx_model(scene, model)
     return _chunked(lambda d, T: _gr.move_to_pose(scene, d, T, g, n_steps), max_vmap(), data, T_target)
 
 
@@ -87,7 +144,7 @@ def batched_move_to_pose(scene, data, T_target, g=0.0, n_steps: int = 40):
     T = jnp.asarray(T_target, jnp.float32)
     if T.ndim != 3 or T.shape[1:] != (4, 4):
         raise ValueError(f"T_target.shape={tuple(T.shape)}: expected (K, 4, 4)")
-    return _bmove(scene, data, T, jnp.float32(g), int(n_steps))
+    return _bmove(scene, model_for(scene, data), data, T, jnp.float32(g), int(n_steps))
 
 
 def make_batched_step(scene, chunk: int | None = None):

@@ -69,6 +69,10 @@ class SceneIds:
     object_geoms: tuple
     gripper_geoms: tuple
     table_geom: int
+    # the planar root joints of the scene's OTHER interacting objects (``make_scene(extra_objects=...)``,
+    # ``arj.sim.multi``): held by the controller like the object's own (``arj.sim.gripper``); () otherwise
+    extra_root_qpos: tuple = ()
+    extra_root_dof: tuple = ()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -146,7 +150,8 @@ def _quat_z(yaw):
 
 def make_scene(object_name: str, workspace: float | None = None, pose=(0.0, 0.0, 0.0), *,
                gripper: _gr.GripperConfig = _gr.GripperConfig(), n_distractors: int = 0, distractor_seed: int = 0,
-               distractors: int = 0, target_copy: bool = False, solver_iterations: int = 20) -> Scene:
+               distractors: int = 0, target_copy: bool = False, solver_iterations: int = 20,
+               extra_objects: tuple = ()) -> Scene:
     """Build the table-top scene of ``object_name`` (one of ``OBJECT_NAMES`` / ``EXTRA_OBJECTS``, or a mesh
     file path with options, ``arj.sim.mesh_objects``: ``make_scene("models/drill.obj?size=0.18")``).
 
@@ -164,6 +169,10 @@ def make_scene(object_name: str, workspace: float | None = None, pose=(0.0, 0.0,
         They follow the ``n_distractors`` ones in ``info.distractors``.
       target_copy: add one more clutter distractor, last: an identical copy of the target.
       solver_iterations: MuJoCo constraint solver iterations.
+      extra_objects: names of further interacting objects (physics included), added after the object with
+        prefixes ``obj1``, ``obj2``, ... at the origin; their poses are per-scene state set by
+        ``arj.sim.multi`` (multi-step tasks), their planar roots are held as the object's own
+        (``SceneIds.extra_root_qpos``). Default (): the single-object scene, unchanged.
     Returns: a ``Scene``. ValueError for an unknown object, a workspace too small for the object at ``pose``
     or an object outside the workspace; ``MeshFileError`` (a ValueError naming the file) for an unusable mesh
     file or a mesh footprint that does not fit the workspace.
@@ -192,6 +201,7 @@ def make_scene(object_name: str, workspace: float | None = None, pose=(0.0, 0.0,
                             rgba=list(TABLE_RGBA), material=add_material(spec, TABLE_RGBA), group=GROUP_TABLE,
                             contype=BIT_TABLE, conaffinity=0, friction=[1.0, 0.005, 0.0001])
     obj = add_object(spec, object_name)
+    extras = [add_object(spec, n, prefix=f"obj{k + 1}") for k, n in enumerate(extra_objects)]
     dis = add_distractors(spec, n_distractors, distractor_seed)
     dis = dis + add_clutter(spec, object_name, distractors, seed=distractor_seed, target_copy=target_copy)
     ginfo = _gr.add_gripper(spec, gripper)
@@ -243,6 +253,8 @@ def make_scene(object_name: str, workspace: float | None = None, pose=(0.0, 0.0,
         object_geoms=tuple(int(g) for g in np.nonzero(in_obj[gbody])[0]),
         gripper_geoms=tuple(int(g) for g in np.nonzero(ggroup == GROUP_GRIPPER)[0]),
         table_geom=int(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "table")),
+        extra_root_qpos=tuple(int(m.jnt_qposadr[jid(n)]) for e in extras for n in e.root_joints),
+        extra_root_dof=tuple(int(m.jnt_dofadr[jid(n)]) for e in extras for n in e.root_joints),
     )
     h = workspace / 2.0
     sinfo = SceneInfo(object=obj, gripper=ginfo, workspace=float(workspace), bounds=(-h, h, -h, h),

@@ -52,7 +52,9 @@ def reach_error(scene, data, T_world_ee=None, frame: str = "reach") -> ReachErro
 
 
 def _require(scene, name):
-    if scene.info.object.name != name:
+    from arj.sim.catalog import task_of  # a bundled stand-in (arj:mug) is its task object
+
+    if task_of(scene.info.object.name) != name:
         raise ValueError(f"scene object {scene.info.object.name!r}: this check needs a {name!r} scene")
 
 
@@ -102,7 +104,9 @@ def drawer_opened(scene, data, drawer: int = 0, threshold: float | None = None):
 
 def task_success(scene, data):
     """bool: the success criterion of the scene's task (``TASKS``: button, mug, drawer)."""
-    name = scene.info.object.name
+    from arj.sim.catalog import task_of
+
+    name = task_of(scene.info.object.name) or scene.info.object.name
     if name == "button":
         return button_pressed(scene, data)
     if name == "mug":
