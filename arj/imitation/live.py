@@ -566,13 +566,10 @@ def _layout(poses: np.ndarray, devices: int):
     and ``put`` laying a batched pytree's leading axis over those devices."""
     if isinstance(devices, bool) or not isinstance(devices, (int, np.integer)) or devices < 0:
         raise ValueError(f"LiveConfig.devices={devices!r}: expected 0 (every device) or a device count >= 1")
-    one = (lambda tree: tree), parallel.pad_leading(poses, sim.replay_shapes(poses.shape[0], 0)[0])
-    if int(devices) == 1:
-        return one
-    mesh = parallel.make_mesh(int(devices), "scenes")
-    n = int(mesh.devices.size)
+    mesh = None if int(devices) == 1 else parallel.make_mesh(int(devices), "scenes")
+    n = 1 if mesh is None else int(mesh.devices.size)
     if n == 1:
-        return one
+        return (lambda tree: tree), parallel.pad_leading(poses, sim.replay_shapes(poses.shape[0], 0)[0])
     return parallel.shard_leading(mesh), parallel.pad_leading(poses, parallel.padded_size(poses.shape[0], n))
 
 
@@ -613,11 +610,6 @@ def _search_of(cfg: LiveConfig, abank, distractor_poses, demo_mask) -> str:
         return cfg.search
     cluttered = distractor_poses is not None and bool(np.any(~np.asarray(sim.is_parked(distractor_poses))))
     return "map" if cluttered or demo_mask is not None else "window"
-
-
-def _pad_scenes(a: np.ndarray, n: int) -> np.ndarray:
-    """``a`` [K, ...] padded to [n, ...] by repeating its last scene (the multi-device layout of ``_layout``)."""
-    return a if a.shape[0] == n else np.concatenate([a, np.repeat(a[-1:], n - a.shape[0], 0)])
 
 
 _NO_STOP = 2 ** 30   # V(h_demo) handed to an explorer that must use its whole budget (the map search)
@@ -690,11 +682,11 @@ def align_and_repeat(scene, demo: Demo, poses, task: str, cfg: LiveConfig = Live
             raise ValueError("data and distractor_poses are both given: expected at most one of them")
         if np.shape(data.qpos)[:1] != (K,):
             raise ValueError(f"data.qpos.shape={tuple(np.shape(data.qpos))}: expected ({K}, nq), one state per pose")
-        data = put(jax.tree_util.tree_map(lambda a: jnp.asarray(_pad_scenes(np.asarray(a), poses.shape[0])), data))
+        data = put(sim.pad_scenes(data, poses.shape[0]))
     elif dp is None:
         data = put(sim.live_data(scene, jnp.asarray(poses)))
     else:
-        data = put(sim.live_data(scene, jnp.asarray(poses), jnp.asarray(_pad_scenes(dp, poses.shape[0]))))
+        data = put(sim.live_data(scene, jnp.asarray(poses), jnp.asarray(parallel.pad_leading(dp, poses.shape[0]))))
     if abank is None and search == "window":
         abank = make_align_bank(demo.h_demo, demo.spec, threshold=demo.object_threshold)
     elif abank is None:

@@ -118,36 +118,15 @@ class MultiScene:
 
 def object_ids(m: mujoco.MjModel, info, base: _sc.SceneIds) -> _sc.SceneIds:
     """``base`` (a scene's ``SceneIds``) with the object fields (``obj_*``, ``object_geoms``) of object ``info``
-    (an ``ObjectInfo`` built into ``m``) and ``extra_root_*`` the planar roots of every other object, so that the
-    controller holds the same roots whichever object a view is about."""
-    def jid(name):
-        return int(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name))
-
-    ob = int(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, info.root_body))
-    if ob < 0:
-        raise ValueError(f"object {info.name!r}: body {info.root_body!r} is not in the model")
-    free_q = free_d = -1
-    joints = []
-    for jn in info.joints:
-        j = jid(jn)
-        if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE:
-            free_q, free_d = int(m.jnt_qposadr[j]), int(m.jnt_dofadr[j])
-        else:
-            joints.append(j)
-    root_j = [jid(n) for n in info.root_joints]
-    in_obj = np.array([m.body_rootid[b] == ob for b in range(m.nbody)])
-    root_q = tuple(int(m.jnt_qposadr[j]) for j in root_j)
-    root_d = tuple(int(m.jnt_dofadr[j]) for j in root_j)
+    (an ``ObjectInfo`` built into ``m``; ``arj.sim.scene.object_ids``) and ``extra_root_*`` the planar roots of
+    every other object, so that the controller holds the same roots whichever object a view is about."""
+    own = _sc.object_ids(m, info)
     all_q = base.obj_root_qpos + base.extra_root_qpos
     all_d = base.obj_root_dof + base.extra_root_dof
     return dataclasses.replace(
-        base, obj_body=ob, obj_qpos=free_q, obj_dof=free_d, obj_mocap=int(m.body_mocapid[ob]),
-        obj_root_qpos=root_q, obj_root_dof=root_d,
-        obj_joint_qpos=tuple(int(m.jnt_qposadr[j]) for j in joints),
-        obj_joint_dof=tuple(int(m.jnt_dofadr[j]) for j in joints),
-        object_geoms=tuple(int(g) for g in np.nonzero(in_obj[m.geom_bodyid])[0]),
-        extra_root_qpos=tuple(q for q in all_q if q not in root_q),
-        extra_root_dof=tuple(d for d in all_d if d not in root_d))
+        base, **own,
+        extra_root_qpos=tuple(q for q in all_q if q not in own["obj_root_qpos"]),
+        extra_root_dof=tuple(d for d in all_d if d not in own["obj_root_dof"]))
 
 
 def check_multi_poses(task: MultiTask, poses, n: int | None = None, name: str = "poses") -> jnp.ndarray:

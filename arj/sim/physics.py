@@ -75,11 +75,9 @@ def model_for(scene, data):
     several (a jitted call's arguments must share devices), else as it is."""
     if not _sharded(data):
         return scene.mjx_model
-    sharding = jax.tree_util.tree_leaves(data)[0].sharding
-    replicated = jax.sharding.NamedSharding(sharding.mesh, jax.sharding.PartitionSpec()) \
-        if isinstance(sharding, jax.sharding.NamedSharding) else jax.sharding.SingleDeviceSharding(
-            sorted(sharding.device_set, key=lambda d: d.id)[0])
-    return jax.device_put(scene.mjx_model, replicated)
+    devices = sorted(jax.tree_util.tree_leaves(data)[0].sharding.device_set, key=lambda d: d.id)
+    mesh = jax.sharding.Mesh(np.asarray(devices), ("devices",))
+    return jax.device_put(scene.mjx_model, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
 
 
 def replay_shapes(k: int, t: int, data=None) -> tuple[int, int]:

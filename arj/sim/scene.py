@@ -148,6 +148,35 @@ def _quat_z(yaw):
     return jnp.stack([jnp.cos(yaw / 2), z, z, jnp.sin(yaw / 2)], -1)
 
 
+def object_ids(m: mujoco.MjModel, info: ObjectInfo) -> dict:
+    """The object fields of ``SceneIds`` for object ``info`` built into ``m``: ``obj_body``, ``obj_qpos`` /
+    ``obj_dof`` (free joint, else -1), ``obj_mocap``, ``obj_root_qpos`` / ``obj_root_dof`` (planar roots),
+    ``obj_joint_qpos`` / ``obj_joint_dof`` (its other joints) and ``object_geoms`` (the geoms of its body
+    subtree). ValueError when its root body is not in ``m``."""
+    def jid(name):
+        return int(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name))
+
+    ob = int(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, info.root_body))
+    if ob < 0:
+        raise ValueError(f"object {info.name!r}: body {info.root_body!r} is not in the model")
+    free_q = free_d = -1
+    joints = []
+    for jn in info.joints:
+        j = jid(jn)
+        if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE:
+            free_q, free_d = int(m.jnt_qposadr[j]), int(m.jnt_dofadr[j])
+        else:
+            joints.append(j)
+    root_j = [jid(n) for n in info.root_joints]
+    in_obj = np.array([m.body_rootid[b] == ob for b in range(m.nbody)])
+    return dict(obj_body=ob, obj_qpos=free_q, obj_dof=free_d, obj_mocap=int(m.body_mocapid[ob]),
+                obj_root_qpos=tuple(int(m.jnt_qposadr[j]) for j in root_j),
+                obj_root_dof=tuple(int(m.jnt_dofadr[j]) for j in root_j),
+                obj_joint_qpos=tuple(int(m.jnt_qposadr[j]) for j in joints),
+                obj_joint_dof=tuple(int(m.jnt_dofadr[j]) for j in joints),
+                object_geoms=tuple(int(g) for g in np.nonzero(in_obj[m.geom_bodyid])[0]))
+
+
 def make_scene(object_name: str, workspace: float | None = None, pose=(0.0, 0.0, 0.0), *,
                gripper: _gr.GripperConfig = _gr.GripperConfig(), n_distractors: int = 0, distractor_seed: int = 0,
                distractors: int = 0, target_copy: bool = False, solver_iterations: int = 20,
@@ -223,19 +252,6 @@ def make_scene(object_name: str, workspace: float | None = None, pose=(0.0, 0.0,
 
     arm = [jid(n) for n in ginfo.arm_joints]
     fing = [jid(n) for n in ginfo.finger_joints]
-    ob = int(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, obj.root_body))
-    free_q = free_d = -1
-    obj_joints = []
-    root_j = [jid(n) for n in obj.root_joints]
-    for jn in obj.joints:
-        j = jid(jn)
-        if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE:
-            free_q, free_d = int(m.jnt_qposadr[j]), int(m.jnt_dofadr[j])
-        else:
-            obj_joints.append(j)
-    gbody = m.geom_bodyid
-    # object geoms: those of bodies in the object's subtree
-    in_obj = np.array([m.body_rootid[b] == ob for b in range(m.nbody)])
     ggroup = m.geom_group
     ids = SceneIds(
         arm_qpos=tuple(int(m.jnt_qposadr[j]) for j in arm), arm_dof=tuple(int(m.jnt_dofadr[j]) for j in arm),
@@ -243,14 +259,9 @@ def make_scene(object_name: str, workspace: float | None = None, pose=(0.0, 0.0,
         finger_qpos=tuple(int(m.jnt_qposadr[j]) for j in fing), finger_dof=tuple(int(m.jnt_dofadr[j]) for j in fing),
         finger_act=tuple(aid(f"act_{n}") for n in ginfo.finger_joints),
         tcp_site=int(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, ginfo.site)),
-        obj_body=ob, obj_qpos=free_q, obj_dof=free_d, obj_mocap=int(m.body_mocapid[ob]),
-        obj_root_qpos=tuple(int(m.jnt_qposadr[j]) for j in root_j),
-        obj_root_dof=tuple(int(m.jnt_dofadr[j]) for j in root_j),
-        obj_joint_qpos=tuple(int(m.jnt_qposadr[j]) for j in obj_joints),
-        obj_joint_dof=tuple(int(m.jnt_dofadr[j]) for j in obj_joints),
+        **object_ids(m, obj),
         distractor_mocap=tuple(int(m.body_mocapid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, d.body)])
                                for d in dis),
-        object_geoms=tuple(int(g) for g in np.nonzero(in_obj[gbody])[0]),
         gripper_geoms=tuple(int(g) for g in np.nonzero(ggroup == GROUP_GRIPPER)[0]),
         table_geom=int(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "table")),
         extra_root_qpos=tuple(int(m.jnt_qposadr[jid(n)]) for e in extras for n in e.root_joints),
