@@ -87,6 +87,11 @@ def test_one_compiled_replay_serves_other_workspaces_cameras_batches_and_lengths
 
     assert sim.replay_shapes(1, 7) == sim.replay_shapes(3, 20) == (4, 32)
     assert sim.replay_shapes(5, 33) == (5, 64)
+    for bad in ((0, 5), (2, -1), (2.5, 5), (True, 5)):
+        with pytest.raises(ValueError, match="expected an integer"):
+            sim.replay_shapes(*bad)
+    with pytest.raises(ValueError, match="n=2"):
+        sim.pad_scenes(jnp.zeros((3, 2)), 2)
     assert hlo(scene, 3, 20) == hlo(other, 1, 7)
     # padded and unpadded batches agree scene by scene
     poses = np.array([[0.02, -0.03, 0.2], [-0.05, 0.04, -0.4], [0.0, 0.06, 1.0]], np.float32)

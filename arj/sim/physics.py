@@ -86,6 +86,9 @@ def replay_shapes(k: int, t: int, data=None) -> tuple[int, int]:
     layout is kept) and ``t`` rounded up to a multiple of ``ACTION_ROWS_MULTIPLE`` (at least one row). The
     demo check (K = 1), small live batches and demos of similar length then share one compiled replay; a
     study's K scenes run unpadded."""
+    for name, v, lo in (("k", k, 1), ("t", t, 0)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+            raise ValueError(f"{name}={v!r}: expected an integer >= {lo} ({'scenes' if name == 'k' else 'action rows'})")
     k_pad = int(k) if (data is not None and _sharded(data)) else max(int(k), MIN_SCENES)
     t_pad = max(1, -(-int(t) // ACTION_ROWS_MULTIPLE)) * ACTION_ROWS_MULTIPLE
     return k_pad, t_pad
@@ -94,6 +97,8 @@ def replay_shapes(k: int, t: int, data=None) -> tuple[int, int]:
 def pad_scenes(tree, n: int):
     """The batched pytree ``tree`` (leading axis K) padded to ``n`` scenes by repeating its last scene."""
     k = int(jax.tree_util.tree_leaves(tree)[0].shape[0])
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not k <= n or k < 1:
+        raise ValueError(f"n={n!r}: expected an integer >= the batch's {k} scenes (and at least one scene)")
     if k == n:
         return tree
     idx = np.minimum(np.arange(n), k - 1)
