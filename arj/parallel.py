@@ -84,3 +84,28 @@ def pad_leading(x, size: int) -> np.ndarray:
     if size == x.shape[0]:
         return x
     return np.concatenate([x, np.repeat(x[-1:], size - x.shape[0], axis=0)], axis=0)
+
+
+def commit_to_one_device(tree, like=None):
+    """``tree`` (a pytree of arrays) committed to one device: the device of ``like``'s first array when given
+    (e.g. an ``mjx.Model``), else of ``tree``'s first committed array, else ``jax.devices()[0]``. A ``tree``
+    with an array laid over several devices is returned as it is (its layout is the caller's), and so is one
+    being traced (inside ``jit`` / ``vmap`` placement is the outer program's).
+
+    Why: a jitted program lowers to different code for committed and uncommitted inputs (sharding
+    annotations), so the same call with arrays built on the host (uncommitted) and with arrays derived from a
+    committed model (MJX commits ``put_model`` / ``make_data``) compiled twice."""
+    import jax
+
+    leaves = jax.tree_util.tree_leaves(tree)
+    if not leaves:
+        return tree
+    if any(isinstance(a, jax.core.Tracer) for a in leaves):
+        return tree
+    if any(len(getattr(getattr(a, "sharding", None), "device_set", ())) > 1 for a in leaves):
+        return tree
+    refs = jax.tree_util.tree_leaves(like) if like is not None else \
+        [a for a in leaves if isinstance(a, jax.Array) and a.committed]
+    ref = next((a for a in refs if isinstance(a, jax.Array)), None)
+    device = next(iter(ref.devices())) if ref is not None else jax.devices()[0]
+    return jax.device_put(tree, device)

@@ -10,17 +10,21 @@ enable_compilation_cache()
 
 
 def _log_compiles(path: str) -> None:
-    """With ``ARJ_COMPILE_LOG=<file>``: append ``test<TAB>function<TAB>seconds`` for every XLA compilation (or
-    persistent-cache load) to ``<file>.<worker>``: where the suite's time goes."""
+    """With ``ARJ_COMPILE_LOG=<file>``: append ``test<TAB>function<TAB>seconds<TAB>kind`` for every trace, lowering
+    and XLA compilation (or persistent-cache load; kind ``trace`` / ``lower`` / ``compile``) to
+    ``<file>.<worker>``: where the suite's time goes."""
     from jax import monitoring
 
     out = f"{path}.{os.environ.get('PYTEST_XDIST_WORKER', 'main')}"
 
+    kinds = {"/jax/core/compile/backend_compile_duration": "compile", "/jax/core/compile/jaxpr_trace_duration":
+             "trace", "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower"}
+
     def listen(event, duration, fun_name="?", **_):
-        if event == "/jax/core/compile/backend_compile_duration":
+        if event in kinds:
             test = os.environ.get("PYTEST_CURRENT_TEST", "?").split(" ")[0]
             with open(out, "a") as f:
-                f.write(f"{test}\t{fun_name}\t{duration:.3f}\n")
+                f.write(f"{test}\t{fun_name}\t{duration:.3f}\t{kinds[event]}\n")
 
     monitoring.register_event_duration_secs_listener(listen)
 
@@ -34,13 +38,39 @@ import gc  # noqa: E402
 import pytest  # noqa: E402
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _free_compiled_programs_after_each_module():
-    """Drop the in-memory compiled programs after each test module (they reload from the persistent cache):
-    one worker compiling hundreds of programs ran XLA:CPU's JIT out of mappable code memory
-    ("LLVM ERROR: Unable to allocate section memory" / a worker aborted in backend_compile)."""
-    yield
-    import jax
+def _mapped_regions() -> int:
+    """How many memory mappings this process holds (Linux; 0 where /proc is missing)."""
+    try:
+        with open("/proc/self/maps", "rb") as f:
+            return sum(1 for _ in f)
+    except OSError:
+        return 0
 
-    jax.clear_caches()
-    gc.collect()
+
+def _map_limit() -> int:
+    try:
+        with open("/proc/sys/vm/max_map_count") as f:
+            return int(f.read())
+    except (OSError, ValueError):
+        return 65530
+
+
+# Drop the compiled programs once the process holds half of the kernel's mappings: XLA:CPU maps every compiled
+# program's code, and a worker that compiled thousands ran out ("LLVM ERROR: Unable to allocate section memory",
+# a worker aborted in backend_compile). Clearing after every module instead made every module re-trace and
+# re-lower the programs it shares with earlier ones (MJX's step: ~5 s each) and recompile every eager op.
+_CLEAR_AT_MAPS = int(os.environ.get("ARJ_TEST_CLEAR_AT_MAPS", _map_limit() // 2))
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _free_compiled_programs_when_code_memory_runs_short():
+    yield
+    maps = _mapped_regions()
+    if os.environ.get("ARJ_COMPILE_LOG"):
+        with open(f"{os.environ['ARJ_COMPILE_LOG']}.{os.environ.get('PYTEST_XDIST_WORKER', 'main')}", "a") as f:
+            f.write(f"#maps\t{maps}\t{maps > _CLEAR_AT_MAPS}\n")
+    if maps > _CLEAR_AT_MAPS:
+        import jax
+
+        jax.clear_caches()
+        gc.collect()

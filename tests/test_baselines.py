@@ -18,9 +18,15 @@ from arj.imitation.live import LiveConfig, record_demo
 CAM = sim.GripperConfig(width=128, height=72)
 LIVE = LiveConfig(pixel_size=0.004)
 TINY_NET = C.NetSettings(channels=(4, 8, 8, 8), fc=(16, 16, 16))
-TINY_TRAIN = C.TrainConfig(epochs=1, batch_size=8, min_steps=4, chunks=1)
-TINY_BC = bc.BCSettings(horizon=3, rollout_steps=3, train=TINY_TRAIN, net=TINY_NET)
+# One jitted step per call (cpu_unroll=1): each training program compiles one step, not a block of 8 unrolled
+# ones (~3 s against ~26 s each); test_train_regressors covers the unrolled, masked blocks of the default.
+TINY_TRAIN = C.TrainConfig(epochs=1, batch_size=8, min_steps=4, chunks=1, cpu_unroll=1)
+TINY_BC = bc.BCSettings(horizon=2, rollout_steps=3, train=TINY_TRAIN, net=TINY_NET)
 TINY_C2F = c2f.C2FSettings(samples=8, samples_star=12, frames_per_traj=2, train=TINY_TRAIN, net=TINY_NET)
+# 12 C2F images = 6 approach + 6 last-inch: every wrist render of the mug below is a batch of 6 (one compiled
+# render_observations), and every C2F training set has 12 rows (one compiled training step, the checkpoint
+# test's too)
+C2F_ROWS = 12
 
 
 def _facing(key, n, z=0.5):
@@ -56,10 +62,11 @@ def test_train_regressors_lowers_loss_on_its_own_rows():
     x = jax.random.uniform(k1, (96, 64, 64, 2))
     y = jnp.stack([x[..., 0].mean((1, 2)), x[..., 1].mean((1, 2)) * 2.0, x[:, :32, :, 0].mean((1, 2))], -1)
     y = (y - y.mean(0)) * 20.0
-    cfg = C.TrainConfig(epochs=40, batch_size=16, min_steps=10, chunks=2, lr=3e-3)
+    # 123 steps in unrolled blocks of 2: the CPU path of the default config, its last block masked past the end
+    cfg = C.TrainConfig(epochs=41, batch_size=16, min_steps=10, chunks=2, lr=3e-3, cpu_unroll=2)
     reg, info = C.train_regressors(k2, x, y, [48, 48], cfg, TINY_NET, offsets=[0, 48])
     assert np.all(info["loss_last"] < 0.5 * info["loss_first"]), info
-    assert info["steps"].tolist() == [120, 120]
+    assert info["steps"].tolist() == [123, 123]
     # target normalisation comes from each member's own rows
     np.testing.assert_allclose(np.asarray(reg.y_mean[1]), np.asarray(y[48:].mean(0)), rtol=1e-4, atol=1e-4)
     with pytest.raises(ValueError, match="counts"):
@@ -67,9 +74,9 @@ def test_train_regressors_lowers_loss_on_its_own_rows():
 
 
 def test_checkpoint_round_trip(tmp_path):
-    x = jax.random.uniform(jax.random.PRNGKey(3), (16, 64, 64, 2))
-    y = jax.random.normal(jax.random.PRNGKey(4), (16, 3))
-    reg, _ = C.train_regressors(jax.random.PRNGKey(5), x, y, [16, 8], TINY_TRAIN, TINY_NET)
+    x = jax.random.uniform(jax.random.PRNGKey(3), (C2F_ROWS, 64, 64, 2))
+    y = jax.random.normal(jax.random.PRNGKey(4), (C2F_ROWS, 3))
+    reg, _ = C.train_regressors(jax.random.PRNGKey(5), x, y, [C2F_ROWS, 6], TINY_TRAIN, TINY_NET)
     path = C.save_regressor(tmp_path / "ck.npz", reg, {"rows": ["a", "b"]})
     back, meta = C.load_regressor(path, C.regressor_template(TINY_NET, 2))
     assert meta["rows"] == ["a", "b"]
@@ -92,14 +99,14 @@ def mug():
 def test_data_labels_match_true_poses_and_true_bottleneck_reaches_reference(mug):
     scene, demo = mug
     X = demo.X_demo_start
-    d = c2f.collect(scene, jax.random.PRNGKey(7), 12, X, TINY_C2F)
+    d = c2f.collect(scene, jax.random.PRNGKey(7), C2F_ROWS, X, TINY_C2F)
     assert d.approach_obs.shape == (6, 64, 64, 2) and d.last_obs.shape == (6, 64, 64, 2)
     for T, y, obj in ((d.approach_T, d.approach_y, d.approach_obj), (d.last_T, d.last_y, d.last_obj)):
         np.testing.assert_allclose(np.asarray(apply_planar_offset(T, y)), np.asarray(C.bottleneck_poses(scene, obj, X)),
                                    atol=1e-5)
     assert np.abs(np.asarray(d.last_y[:, :2])).max() <= TINY_C2F.last_inch_xy + 1e-6
     assert np.isfinite(np.asarray(d.approach_obs)).all() and float(d.approach_obs[..., 1].max()) > 0.1
-    b = bc.collect(scene, jax.random.PRNGKey(8), 2, X, TINY_BC)
+    b = bc.collect(scene, jax.random.PRNGKey(8), 3, X, TINY_BC)   # 3 x 2 periods: a batch of 6 renders
     goal = jnp.repeat(C.bottleneck_poses(scene, b.obj_poses, X), TINY_BC.horizon, 0)
     np.testing.assert_allclose(np.asarray(b.vel), np.asarray(bc.expert_velocity(b.T_world_ee, goal, 2.0, 0.15, 0.8)),
                                atol=1e-5)
@@ -119,7 +126,7 @@ def test_reach_study_has_baseline_rows(tmp_path):
         "objects=['mug']", "scenes=2", "gripper.width=128", "gripper.height=72", "live.pixel_size=0.004",
         "explorer=scan",
         "figures=false"])
-    cfg = dataclasses.replace(cfg, bc=TINY_BC, c2f=TINY_C2F)
+    cfg = dataclasses.replace(cfg, bc=TINY_BC, c2f=dataclasses.replace(TINY_C2F, samples=C2F_ROWS))
     res = reach.run(cfg, tmp_path, progress=False)
     saved = json.loads((tmp_path / "results.json").read_text())
     o = saved["objects"]["mug"]

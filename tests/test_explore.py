@@ -25,11 +25,20 @@ def _l_shape(n=40):
 # ----------------------------------------------------------------------------------------------------------
 # dataset
 # ----------------------------------------------------------------------------------------------------------
-def test_dataset_pairs_are_covered_subsets_of_rotated_placed_crops():
-    h = _l_shape()
-    d = ex.make_dataset(h, jax.random.PRNGKey(0), 64)
+N_PAIRS = 240   # one dataset program for the dataset checks and the trained renderer
+
+
+@pytest.fixture(scope="module")
+def pairs():
+    """The L-shape's pairs on a 32 x 32 map: checked below and the training set of ``trained``."""
+    return ex.make_dataset(_l_shape(32), jax.random.PRNGKey(0), N_PAIRS)
+
+
+def test_dataset_pairs_are_covered_subsets_of_rotated_placed_crops(pairs):
+    h = _l_shape(32)
+    d = pairs
     label, seen, part = np.asarray(d.label), np.asarray(d.seen), np.asarray(d.partial)
-    assert label.shape == seen.shape == (64, 40, 40) and label.dtype == np.float32 and seen.dtype == bool
+    assert label.shape == seen.shape == (N_PAIRS, 32, 32) and label.dtype == np.float32 and seen.dtype == bool
     # the input is the label where seen and nothing elsewhere
     assert np.array_equal(part[seen], label[seen]) and np.all(part[~seen] == 0)
     # labels hold only the demo's object heights, and about its area (nearest-cell rotation)
@@ -46,8 +55,8 @@ def test_dataset_pairs_are_covered_subsets_of_rotated_placed_crops():
     some_hidden = (obj & ~seen).any((1, 2)).mean()
     assert some_seen > 0.8 and some_hidden > 0.5, (some_seen, some_hidden)
     # deterministic per key, different for another key
-    d2 = ex.make_dataset(h, jax.random.PRNGKey(0), 64)
-    d3 = ex.make_dataset(h, jax.random.PRNGKey(1), 64)
+    d2 = ex.make_dataset(h, jax.random.PRNGKey(0), N_PAIRS)
+    d3 = ex.make_dataset(h, jax.random.PRNGKey(1), N_PAIRS)
     assert np.array_equal(np.asarray(d2.label), label) and np.array_equal(np.asarray(d2.seen), seen)
     assert not np.array_equal(np.asarray(d3.label), label)
 
@@ -85,11 +94,9 @@ SMALL = ex.RendererConfig(widths=(8, 16, 16), steps=120, batch_size=8, eval_ever
 
 
 @pytest.fixture(scope="module")
-def trained():
-    h = _l_shape(32)
-    data = ex.make_dataset(h, jax.random.PRNGKey(0), 240)
-    r, log = ex.train_renderer(data, jax.random.PRNGKey(1), SMALL, progress=False)
-    return r, log, data
+def trained(pairs):
+    r, log = ex.train_renderer(pairs, jax.random.PRNGKey(1), SMALL, progress=False)
+    return r, log, pairs
 
 
 def test_training_lowers_the_validation_loss(trained):
@@ -117,8 +124,8 @@ def test_checkpoint_round_trip_and_errors(trained, tmp_path):
     path = ex.save_renderer(tmp_path / "r.npz", r, {"note": "test"})
     back = ex.load_renderer(path, SMALL, (32, 32))
     assert back.shape == (32, 32) and back.z_scale == r.z_scale and back.cfg.arch() == SMALL.arch()
-    p0 = np.asarray(ex.predict(r, data.partial[:3], data.seen[:3]))
-    p1 = np.asarray(ex.predict(back, data.partial[:3], data.seen[:3]))
+    p0 = np.asarray(ex.predict(r, data.partial[:4], data.seen[:4]))      # 4 pairs: the program of the test above
+    p1 = np.asarray(ex.predict(back, data.partial[:4], data.seen[:4]))
     assert np.array_equal(p0, p1)
     assert not list(tmp_path.glob(".*tmp"))  # atomic write left no temporary file
     # another architecture or grid
@@ -411,10 +418,12 @@ def test_exploration_study_small(tmp_path):
     from arj.experiments import exploration as study
 
     assert load_config(study.ExplorationConfig, "configs/exploration.toml") == study.ExplorationConfig()
-    cfg = load_config(study.ExplorationConfig, None, [
-        "scenes=2", "gripper.width=48", "gripper.height=27", "pixel_size=0.01", "guided.factor=4",
-        "guided.pairs=40", "guided.renderer.steps=4", "guided.renderer.eval_every=2", "guided.renderer.widths=[8,8]",
-        "guided.explore.steps=3", "oracle_directions=2"])
+    # the drawer fixture's camera, grid and K (their frame program is shared); 8 pairs, as the checkpoint run
+    # draws for its figure (one dataset program)
+    small = ["scenes=2", "gripper.width=48", "gripper.height=27", "pixel_size=0.02", "guided.factor=4",
+             "guided.pairs=8", "guided.renderer.widths=[8,8]", "guided.explore.steps=3"]
+    cfg = load_config(study.ExplorationConfig, None, small + [
+        "guided.renderer.steps=4", "guided.renderer.eval_every=2", "oracle_directions=2"])
     res = study.run(cfg, tmp_path, progress=False)
     on_disk = json.loads((tmp_path / "results.json").read_text())
     assert on_disk["v_demo"] == res["v_demo"] > 0
@@ -427,9 +436,7 @@ def test_exploration_study_small(tmp_path):
     for f in ("figure_5_4.png", "figure_5_3cd.png", "paths.png", "renderer.npz", "table_5_4.txt"):
         assert (tmp_path / f).stat().st_size > 0
     # the saved renderer is reused through renderer.checkpoint
-    cfg2 = load_config(study.ExplorationConfig, None, [
-        "scenes=2", "gripper.width=48", "gripper.height=27", "pixel_size=0.01", "guided.factor=4",
-        "guided.renderer.widths=[8,8]", "guided.explore.steps=3", "figures=false", "policies=[\"guided\"]",
-        f"guided.checkpoint=\"{tmp_path / 'renderer.npz'}\""])
+    cfg2 = load_config(study.ExplorationConfig, None, small + [
+        "figures=false", "policies=[\"guided\"]", f"guided.checkpoint=\"{tmp_path / 'renderer.npz'}\""])
     res2 = study.run(cfg2, None, progress=False)
     assert res2["policies"]["guided"]["v_frac_runs"] == res["policies"]["guided"]["v_frac_runs"]

@@ -85,8 +85,8 @@ def test_one_compiled_replay_serves_other_workspaces_cameras_batches_and_lengths
         return live._replay_batch.lower(sc, sc.mjx_model, d, T, jnp.zeros((tp, 7), jnp.float32), jnp.int32(t),
                                         jnp.int32(20), jnp.float32(0.2), jnp.float32(1.0)).as_text()
 
-    assert sim.replay_shapes(1, 7) == sim.replay_shapes(3, 20) == (4, 32)
-    assert sim.replay_shapes(5, 33) == (5, 64)
+    assert sim.replay_shapes(1, 7) == sim.replay_shapes(3, 900) == (4, sim.ACTION_ROWS_MULTIPLE) == (4, 1024)
+    assert sim.replay_shapes(5, 1025) == (5, 2048)
     for bad in ((0, 5), (2, -1), (2.5, 5), (True, 5)):
         with pytest.raises(ValueError, match="expected an integer"):
             sim.replay_shapes(*bad)
@@ -177,20 +177,19 @@ from arj.imitation.live import LiveConfig, align_and_repeat
 enable_compilation_cache()
 assert jax.device_count() == 2, jax.devices()
 scene = sim.make_scene("mug", gripper=sim.GripperConfig(width=128, height=72))   # as SMALL_CAM
-live = LiveConfig(pixel_size=0.004)
+live = LiveConfig(pixel_size=0.004, devices=0)
 demo = load_demo(sys.argv[2])                    # the mug_reach fixture's demo
-poses = sim.sample_live_poses(jax.random.PRNGKey(5), 3, "mug")   # 3 scenes: padded to 4 over 2 devices
-one = align_and_repeat(scene, demo, poses, "reach", live)
-two = align_and_repeat(scene, demo, poses, "reach", dataclasses.replace(live, devices=0))
-np.savez(sys.argv[1], **{f"one_{k}": v for k, v in one._asdict().items() if isinstance(v, np.ndarray)},
-         **{f"two_{k}": v for k, v in two._asdict().items() if isinstance(v, np.ndarray)})
+poses = np.load(sys.argv[3], allow_pickle=False)  # 3 scenes: padded to 4 over 2 devices
+two = align_and_repeat(scene, demo, poses, "reach", live)
+np.savez(sys.argv[1], **{k: v for k, v in two._asdict().items() if isinstance(v, np.ndarray)})
 '''
 
 
 def test_live_scenes_over_two_devices_match_one(tmp_path, mug_reach):
-    """``LiveConfig.devices=0`` lays the K live scenes over every device (2 forced CPU devices here; K = 3 is
-    padded to 4): the explored maps and the alignments equal those of one device exactly; the replayed pose
-    errors agree to float32 physics noise (changing K alone on one device moves them by ~0.02 mm)."""
+    """``LiveConfig.devices=0`` lays the K live scenes over every device (2 forced CPU devices in a subprocess;
+    K = 3 is padded to 4): the explored maps and the alignments equal those of one device (this process)
+    exactly; the replayed pose errors agree to float32 physics noise (changing K alone on one device moves them
+    by ~0.02 mm)."""
     import os
     import subprocess
     import sys
@@ -198,24 +197,29 @@ def test_live_scenes_over_two_devices_match_one(tmp_path, mug_reach):
 
     from arj.imitation.demo import save_demo
 
+    scene, demo, _ = mug_reach
+    poses = np.asarray(sim.sample_live_poses(jax.random.PRNGKey(5), 3, "mug"))
     root = Path(__file__).resolve().parent.parent
     script = tmp_path / "sharded.py"
     script.write_text(_SHARDED_SCRIPT)
     env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(root),
                XLA_FLAGS="--xla_force_host_platform_device_count=2")
-    out, demo_path = tmp_path / "r.npz", tmp_path / "demo.npz"
-    save_demo(demo_path, mug_reach[1])
-    proc = subprocess.run([sys.executable, str(script), str(out), str(demo_path)], capture_output=True, text=True,
-                          timeout=600, env=env)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    r = np.load(out, allow_pickle=False)
-    assert r["two_poses"].shape == (3, 3) and r["two_h_live"].shape == r["one_h_live"].shape
-    np.testing.assert_array_equal(r["two_h_live"], r["one_h_live"])
-    np.testing.assert_array_equal(r["two_T"], r["one_T"])
-    np.testing.assert_array_equal(r["two_refused"], r["one_refused"])
-    np.testing.assert_allclose(r["two_pos_err_mm"], r["one_pos_err_mm"], atol=0.1)
-    np.testing.assert_allclose(r["two_yaw_err_deg"], r["one_yaw_err_deg"], atol=0.05)
-    assert r["one_pos_err_mm"].max() < 5.0
+    out, demo_path, poses_path = tmp_path / "r.npz", tmp_path / "demo.npz", tmp_path / "poses.npy"
+    save_demo(demo_path, demo)
+    np.save(poses_path, poses)
+    proc = subprocess.Popen([sys.executable, str(script), str(out), str(demo_path), str(poses_path)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    one = align_and_repeat(scene, demo, poses, "reach", LIVE)   # one device, while the subprocess compiles
+    _, err = proc.communicate(timeout=600)
+    assert proc.returncode == 0, err[-3000:]
+    two = np.load(out, allow_pickle=False)
+    assert two["poses"].shape == (3, 3) and two["h_live"].shape == np.shape(one.h_live)
+    np.testing.assert_array_equal(two["h_live"], one.h_live)
+    np.testing.assert_array_equal(two["T"], one.T)
+    np.testing.assert_array_equal(two["refused"], one.refused)
+    np.testing.assert_allclose(two["pos_err_mm"], one.pos_err_mm, atol=0.1)
+    np.testing.assert_allclose(two["yaw_err_deg"], one.yaw_err_deg, atol=0.05)
+    assert np.max(one.pos_err_mm) < 5.0
 
 
 def test_live_devices_rejects_bad_counts():

@@ -44,3 +44,25 @@ def test_shard_leading_places_and_checks():
             parallel.shard_leading(mesh)(np.zeros(n + 1))
     with pytest.raises(ValueError, match="divisible"):
         parallel.shard_leading(mesh)(np.float32(1.0))
+
+
+def test_commit_to_one_device_makes_host_and_device_inputs_lower_alike():
+    """A jitted program lowers differently for committed and uncommitted inputs (so it compiled twice);
+    ``commit_to_one_device`` commits both kinds to one device, and keeps a tree laid over several devices."""
+    import jax
+    import jax.numpy as jnp
+
+    from arj.parallel import commit_to_one_device
+
+    f = jax.jit(lambda a, b: a * b)
+    host = (jnp.ones(3), jnp.ones(3))                                 # uncommitted
+    dev = jax.device_put(host, jax.devices()[0])                      # committed
+    assert not host[0].committed and dev[0].committed
+    assert f.lower(*host).as_text() != f.lower(*dev).as_text()        # the failure this guards against
+    a, b = commit_to_one_device(host), commit_to_one_device(dev)
+    assert a[0].committed and b[1].committed
+    assert f.lower(*a).as_text() == f.lower(*b).as_text()
+    like = commit_to_one_device(host, like=dev)
+    assert like[0].devices() == dev[0].devices()
+    assert commit_to_one_device(()) == ()
+    assert jax.jit(lambda a: commit_to_one_device((a, 2 * a))[1])(jnp.ones(2)).tolist() == [2.0, 2.0]   # traced

@@ -44,9 +44,15 @@ def _mm(demo):
                      demo.control_dt, demo.gripper_box, demo.object_threshold)
 
 
-def _agree(a, b):
-    return (np.abs(a.pos_err_mm - b.pos_err_mm).max() <= 0.1 and np.abs(a.yaw_err_deg - b.yaw_err_deg).max() <= 0.05
-            and np.array_equal(a.refused, b.refused))
+def _assert_same_demo(a, b, name):
+    """Every field of the Demo ``a`` equals ``b``'s exactly (arrays: dtype, shape and every value): the live phase,
+    a deterministic function of them, then replays ``a`` exactly as it replays ``b``."""
+    for field, x, y in zip(a._fields, a, b):
+        if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
+            assert np.asarray(x).dtype == np.asarray(y).dtype, (name, field, np.asarray(x).dtype, np.asarray(y).dtype)
+            np.testing.assert_array_equal(x, y, err_msg=f"{name}: {field}")
+        else:
+            assert x == y, (name, field, x, y)
 
 
 def test_round_trip_replays_the_same(rec):
@@ -56,33 +62,24 @@ def test_round_trip_replays_the_same(rec):
     mm = _mm(demo)
     for name, (d, rep) in back.items():
         assert rep == R.ImportReport(36, 36, 0, demo.actions.shape[0], demo.control_dt, rep.interaction_start), name
-        np.testing.assert_array_equal(d.T_world_cam, demo.T_world_cam)   # float32 -> quaternion -> float32: exact
-        np.testing.assert_array_equal(d.X_demo_start, demo.X_demo_start)
-        np.testing.assert_array_equal(d.actions, demo.actions)
-        assert (d.task, d.control_dt, d.spec, d.intrinsics) == (demo.task, demo.control_dt, demo.spec, demo.intrinsics)
-        ref = demo if name == "sqlite" else mm    # 32FC1 is lossless; 16UC1 / PNGs round to the millimetre
-        np.testing.assert_array_equal(d.depths, ref.depths)
-        np.testing.assert_array_equal(d.h_demo, ref.h_demo)
+        # T_world_cam: float32 -> quaternion -> float32, exact; the depths: 32FC1 is lossless, 16UC1 / PNGs round
+        # to the millimetre -- so the import is, field for field, the demo or its millimetre copy
+        _assert_same_demo(d, demo if name == "sqlite" else mm, name)
+    assert not np.array_equal(mm.depths, demo.depths)     # the two references differ: the comparison can fail
     # the re-imported file survives the .npz format too
     save_demo(root / "back.npz", back["mcap"][0])
     assert load_demo(root / "back.npz").v_demo == back["mcap"][0].v_demo
 
     poses = sim.sample_live_poses(jax.random.PRNGKey(3), 3, "mug")
     run = lambda d: align_and_repeat(scene, d, poses, "reach", LIVE)  # noqa: E731
-    r_orig, r_mm = run(demo), run(mm)
-    assert not r_orig.refused.any()
+    # the original and an imported 16-bit bag, replayed end to end (each other import is, field for field, one of
+    # these two demos -- asserted above -- so it replays exactly as that one)
+    r_orig, r_mm = run(demo), run(back["mcap"][0])
+    assert not r_orig.refused.any() and np.array_equal(r_mm.refused, r_orig.refused)
     # millimetre rounding (16UC1 / PNG) is the only loss; at 4 mm cells and 128 x 72 it moves a few rim points
-    # across cells, so it is bounded here, not within 0.05 deg (the lossless 32FC1 bag is compared below)
+    # across cells, so it is bounded here, not within 0.05 deg
     assert np.abs(r_mm.pos_err_mm - r_orig.pos_err_mm).max() < 0.5
     assert np.abs(r_mm.yaw_err_deg - r_orig.yaw_err_deg).max() < 0.5
-    for name, (d, _) in back.items():
-        r = run(d)
-        ref = r_orig if name == "sqlite" else r_mm
-        assert _agree(r, ref), (name, r.pos_err_mm, ref.pos_err_mm, r.yaw_err_deg, ref.yaw_err_deg)
-    # the comparison can fail: a start pose 1 mm off is told apart
-    shifted = demo._replace(X_demo_start=demo.X_demo_start + np.pad(np.full((3, 1), 1e-3 / 3 ** 0.5, np.float32),
-                                                                    ((0, 1), (3, 0))))
-    assert not _agree(run(shifted), r_orig)
 
 
 # ------------------------------------------------------------------------------------------------ bad folders

@@ -10,10 +10,12 @@ from arj import config as cfglib
 from arj.experiments import ringpeg
 from arj.io import OutDirError
 
-TINY = ["data.image_size=16", "data.supersample=1", "data.n_train=64", "data.n_test=20", "data.hr_traj=1",
-        "data.hr_steps=10", "data.sor_passes=1", "data.sor_steps=10", "data.smor_n=10", "data.smor_objects=2",
-        "train.epochs=1", "train.batch_size=32", "deep_ensemble.members=2", "mc_dropout.passes=3", "mimo.heads=2",
-        "predict_batch=32", "seeds=2", "figures=false"]
+# the sizes of tests/test_ringpeg.py::test_small_run_end_to_end (figures aside): the two modules' rendering,
+# training and prediction programs are the same ones, compiled once for the suite
+TINY = ["data.image_size=24", "data.supersample=1", "data.n_train=160", "data.n_test=40", "data.hr_traj=2",
+        "data.hr_steps=10", "data.sor_passes=1", "data.sor_steps=20", "data.smor_n=20", "data.smor_objects=2",
+        "train.epochs=2", "deep_ensemble.members=2", "mc_dropout.passes=4", "mimo.heads=2", "predict_batch=64",
+        "seeds=2", "figures=false"]
 
 
 def _same(a, b):

@@ -1,7 +1,8 @@
 """arj.sim physics: gripper tracking in free space, mug lift, drawer pull, button press, task checks.
 
-Compiles ``gripper.step`` once per scene (mug, drawer, button) and ``step_to_pose`` once (mug); the
-persistent compilation cache makes later runs fast.
+Compiles ``gripper.step`` once per scene (mug, drawer, button), ``step_to_pose`` once (mug) and the batched step
+once (mug); the drawer and button scenes are built with their test pose as the demo pose, so their start state is
+``data0`` (no extra ``reset`` program). The persistent compilation cache makes later runs fast.
 """
 import math
 
@@ -140,9 +141,9 @@ def test_mug_lifted_by_its_handle(mug):
 
 
 def test_drawer_opened_by_pulling_its_handle():
-    sc = sim.make_scene("drawer")
-    pose = jnp.array([0.1, 0.05, 0.3])
-    d = sim.reset(sc, pose)
+    pose = (0.1, 0.05, 0.3)
+    sc = sim.make_scene("drawer", pose=pose)
+    d = sc.data0
     d, T = _approach(sc, d, "handle0", 0.0)
     for _ in range(6):
         d = STEP(sc, d, jnp.array([0, 0, 0, 0, 0, 0, 1.0]))
@@ -159,8 +160,8 @@ def test_drawer_opened_by_pulling_its_handle():
 
 
 def test_button_depressed_by_pushing_down():
-    sc = sim.make_scene("button")
-    d = sim.reset(sc, jnp.array([-0.08, 0.1, -0.6]))
+    sc = sim.make_scene("button", pose=(-0.08, 0.1, -0.6))
+    d = sc.data0
     tip = sc.info.gripper.tip_offset
     d, T = _approach(sc, d, "press", 1.0, z_extra=tip + 0.002)   # closed finger tips just above the cap
     assert float(sim.tasks.button_depression(sc, d)) < 0.001

@@ -2,23 +2,24 @@
 expected frames and size, the map fills up during the exploration, the gripper moves during the replay, a
 refused scene's column shows REFUSED and holds still, the replay's trajectory ends where the live phase's replay
 did, and a study run with the video off writes no file and the same results as with it on. Small on purpose:
-a 64 x 36 wrist camera, 4 mm cells, 2 scenes, and one scene model for every run (so the programs compile
-once)."""
+a 64 x 36 wrist camera, 4 mm cells, 2 scenes, one scene model for every run (so the programs compile once), and
+the frames checked are those the study's own video run made (no second live phase and video)."""
 import json
 
 import cv2
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from arj import sim
 from arj.config import ConfigError, load_config
 from arj.experiments import _video
-from arj.imitation.live import LiveConfig, align_and_repeat, record_demo, replay_trajectory
+from arj.imitation.live import LiveConfig, replay_trajectory
 
 CAM = sim.GripperConfig(width=64, height=36)
 LIVE = LiveConfig(pixel_size=0.004)
-STRIDE = 6
+STRIDE = _video.STRIDE   # the study's: every second control period of the move and the replay
 # scene 0 acts; scene 1 sticks out of the map and is refused (as in tests/test_imitation.py)
 POSES = np.array([[0.05, -0.04, 0.3], [0.27, 0.0, 0.2]], np.float32)
 
@@ -29,9 +30,9 @@ OVER = ["objects=['mug']", "scenes=2", "gripper.width=64", "gripper.height=36", 
 
 @pytest.fixture(scope="module")
 def live(tmp_path_factory):
-    """The reach study run twice on one scene model (video off, then on: the second run and everything after
-    reuse the first's compiled programs), then the live phase on POSES and its video frames (every STRIDE-th
-    control period)."""
+    """The reach study run twice on one scene model and the live poses POSES (video off, then on: the second run
+    reuses the first's compiled programs); from the second, what its video was made of (the scene, demo and
+    ``LiveResult`` given to ``live_video_frames``) and a copy of every frame it wrote."""
     from arj.experiments import reach
 
     scene = sim.make_scene("mug", gripper=CAM)
@@ -40,18 +41,39 @@ def live(tmp_path_factory):
         assert (name, gripper, distractors, target_copy) == ("mug", CAM, 0, False)
         return scene
 
+    def same_poses(key, n, name, yaw_range_deg=(-45.0, 45.0)):
+        assert (n, name) == (2, "mug")
+        return jnp.asarray(POSES)
+
+    made = {}
+    video_frames = _video.live_video_frames
+
+    def kept_frames(*args, **kwargs):   # live_video_frames, keeping its arguments and a copy of each frame
+        vf = video_frames(*args, **kwargs)
+        frames = []
+
+        def tee():
+            for f in vf.frames:
+                frames.append(f.copy())
+                yield f
+        made.update(args=args, kwargs=kwargs, vf=vf, frames=frames)
+        return vf._replace(frames=tee())
+
     d = tmp_path_factory.mktemp("video")
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(sim, "make_scene", same_scene)
+        mp.setattr(sim, "sample_live_poses", same_poses)
         off = reach.run(load_config(reach.ReachConfig, None, OVER), d / "off", progress=False)
+        mp.setattr(_video, "live_video_frames", kept_frames)
         on = reach.run(load_config(reach.ReachConfig, None, OVER + ["video=true", "video_scenes=2"]), d / "on",
                        progress=False)
-    demo, _ = record_demo(scene, "reach", LIVE)
-    r = align_and_repeat(scene, demo, POSES, "reach", LIVE)
+    (scene_v, demo, r, task, cfg, scenes), kw = made["args"], made["kwargs"]
+    assert (scene_v, task, cfg, tuple(scenes)) == (scene, "reach", LIVE, (0, 1))
+    assert kw["stride"] == STRIDE and kw["distractor_poses"] is None and kw["walk"] is None
+    np.testing.assert_array_equal(r.poses, POSES)
     assert not r.refused[0] and r.refused[1], r.refused
-    vf = _video.live_video_frames(scene, demo, r, "reach", LIVE, (0, 1), stride=STRIDE)
-    frames = list(vf.frames)
-    return {"scene": scene, "demo": demo, "r": r, "vf": vf, "frames": frames, "off": off, "on": on, "dir": d}
+    return {"scene": scene, "demo": demo, "r": r, "vf": made["vf"], "frames": made["frames"], "off": off, "on": on,
+            "dir": d}
 
 
 def _col(frame, v, tile=_video.TILE):
@@ -132,7 +154,7 @@ def test_replay_trajectory_ends_where_the_live_replay_did(live):
     assert traj.qpos.shape == (2, S + 1, scene.mj_model.nq) and traj.mocap_pos.shape[:2] == (2, S + 1)
     np.testing.assert_array_equal(np.asarray(traj.qpos[:, 0]), np.asarray(data.qpos))
     np.testing.assert_array_equal(np.asarray(traj.qpos[:, -1]), np.asarray(final.qpos))
-    err = jax.vmap(lambda d: sim.reach_error(scene, d))(final)
+    err = jax.jit(jax.vmap(lambda d: sim.reach_error(scene, d)))(final)   # one program, not ~30 eager ops
     np.testing.assert_allclose(np.asarray(err.pos_err_mm)[0], r.pos_err_mm[0], atol=0.05)
     with pytest.raises(ValueError, match="T_start"):
         replay_trajectory(scene, data, T_start[:1], demo.actions, LIVE)

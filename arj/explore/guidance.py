@@ -25,8 +25,9 @@ Policies (``ExploreConfig.policy``):
 ``straight_line_oracle`` is a hindsight reference, not a policy: the best of several straight walks per scene.
 
 ``explore`` runs K scenes at once: ``jax.vmap`` over the scenes of the step function, the steps either one
-``lax.scan`` (``use_scan``) or a Python loop over the jitted, vmapped step (default; see ``_run``); the loop
-state is a ``WalkCarry`` and each step's record a ``WalkFrame``. Frame 0 is the view from the start pose; each
+``lax.scan`` (``use_scan``) or a Python loop (default; see ``_run``) over two jitted, vmapped halves of the
+step: the policy's move, and the frame (render, fusion, V, stop rule) that every policy, budget and stop rule
+shares as one compiled program; the loop state is a ``WalkCarry`` and each step's record a ``WalkFrame``. Frame 0 is the view from the start pose; each
 step adds one frame. V(h_live) (``arj.geometry.object_area``) is recorded after every frame; with
 ``stop_at_target`` (an argument of ``explore``, not a knob of ``ExploreConfig``: the caller's stop rule) a
 scene stops (no more moves or fusion) once V(h_live) >= (1 - ``area_tolerance``) V(h_demo), and the step
@@ -47,6 +48,7 @@ from arj.config import check_fields, field
 from arj.geometry import (Heightmap, HeightmapSpec, cell_centers, empty_heightmap, fuse_heightmap, matmul,
                           object_area)
 from arj.sim import gripper as _gr
+from arj.sim.scene import on_model_device
 from arj.sim.scan import SCAN_MAX_DEPTH, default_scan_height, render_views
 from arj.explore.renderer import Renderer, RendererConfig, _apply, coarse_spec, coarsen
 
@@ -75,8 +77,8 @@ class ExploreConfig:
     would take in the most of it, ``coverage_direction``); coverage_slack: a position counts as "most" when it
     sees >= (1 - coverage_slack) of the best position's mass; coverage_fov: the central fraction of the
     image a cell must fall in to count as seen by a candidate view (``view_footprint``); use_scan: run the
-    steps as one ``lax.scan`` (else a Python loop over one jitted, vmapped step -- same numbers, ~8x faster
-    with the renderer on XLA:CPU). When to stop (``area_tolerance``, ``stop_at_target``) is the caller's:
+    steps as one ``lax.scan`` (else a Python loop over the jitted, vmapped move and frame -- same numbers,
+    ~8x faster with the renderer on XLA:CPU). When to stop (``area_tolerance``, ``stop_at_target``) is the caller's:
     arguments of ``explore``, and in align-and-repeat ``arj.imitation.live.LiveConfig.area_tolerance``.
     """
 
@@ -166,12 +168,15 @@ class _RendererStatic(NamedTuple):
 
 
 class _WalkFns(NamedTuple):
-    """``_fns``' per-scene pure functions: ``init(d, key, v_demo) -> WalkCarry``, ``body(d, params, path,
-    v_demo, carry, t) -> (WalkCarry, WalkFrame)`` and ``seen_frac(hm) -> float32``."""
+    """``_fns``' per-scene pure functions of one step, split where the policy ends: ``move(params, path, carry,
+    t) -> (nxt float32[2], GuidedState)`` the policy's next TCP target (unclipped) and direction buffer (both
+    held once the scene is done); ``advance(d, carry, nxt, target, stop) -> (WalkCarry, WalkFrame)`` the
+    policy-free rest (clip, render, fuse, V, the stop rule); ``body(d, params, path, target, stop, carry, t)``
+    the two composed."""
 
-    init: Callable
+    move: Callable
+    advance: Callable
     body: Callable
-    seen_frac: Callable
 
 
 def _camera_pose(scene, yaw: float, height: float) -> np.ndarray:
@@ -400,9 +405,9 @@ def _inside(spec: HeightmapSpec, bounds) -> np.ndarray:
     return (x[None, :] >= x0) & (x[None, :] <= x1) & (y[:, None] >= y0) & (y[:, None] <= y1)
 
 
-def _fns(scene, cfg, spec, cspec, r_static, threshold, tol, stop) -> _WalkFns:
+def _fns(scene, cfg, spec, cspec, r_static, threshold) -> _WalkFns:
     """The per-scene pure functions of the exploration loop (``_WalkFns``); ``r_static`` a ``_RendererStatic``
-    (guided) or None, ``tol`` the area tolerance of the target, ``stop`` whether a scene stops there."""
+    (guided) or None. The stop rule (the target V and whether a scene stops there) is traced, not static."""
     height = float(cfg.height)
     intr = scene.info.intrinsics
     box = jnp.asarray(scene.info.gripper.gripper_box_array())
@@ -425,18 +430,8 @@ def _fns(scene, cfg, spec, cspec, r_static, threshold, tol, stop) -> _WalkFns:
     def seen_frac(hm):
         return ((hm.seen & in_fine).sum() / n_ws).astype(jnp.float32)
 
-    def init(d, key, v_demo):
-        target = (1.0 - tol) * v_demo
-        xy0 = jnp.clip(jnp.asarray(cfg.start_xy, jnp.float32), lo, hi)
-        hm = look(d, xy0, empty_heightmap(spec))
-        v = object_area(hm.height, threshold)
-        done = jnp.bool_(stop) & (v >= target)
-        return WalkCarry(xy=xy0, hm=hm, guided=GuidedState.empty(cfg.buffer), done=done, used=jnp.int32(1),
-                         reached=v >= target, key=key, v=v)
-
-    def body(d, params, path, v_demo, c: WalkCarry, t):
-        target = (1.0 - tol) * v_demo
-        xy, hm, gs, done, used, reached, key = c.xy, c.hm, c.guided, c.done, c.used, c.reached, c.key
+    def move(params, path, c: WalkCarry, t):
+        xy, hm, gs = c.xy, c.hm, c.guided
         if cfg.policy == "guided":
             zc = r_static.z_scale
             ch = coarsen(hm.height, hm.seen, r_static.factor)
@@ -447,48 +442,70 @@ def _fns(scene, cfg, spec, cspec, r_static, threshold, tol, stop) -> _WalkFns:
             nxt = xy + delta
         elif cfg.policy == "random":
             gs2 = gs
-            nxt = xy + random_step(jax.random.fold_in(key, t), cfg.step_size)
+            nxt = xy + random_step(jax.random.fold_in(c.key, t), cfg.step_size)
         else:
             gs2 = gs
             nxt = path[t] - off
+        return nxt, jax.tree_util.tree_map(lambda a, b: jnp.where(c.done, a, b), gs, gs2)
+
+    def advance(d, c: WalkCarry, nxt, target, stop):
+        xy, hm, done, used, reached = c.xy, c.hm, c.done, c.used, c.reached
         nxt = jnp.clip(nxt, lo, hi)
         new = look(d, nxt, hm)
         keep = lambda a, b: jnp.where(done, a, b)  # noqa: E731
         hm = jax.tree_util.tree_map(keep, hm, new)
         xy = keep(xy, nxt)
-        gs = jax.tree_util.tree_map(keep, gs, gs2)
         used = used + (~done).astype(jnp.int32)
         v = object_area(hm.height, threshold)
         reached = reached | (v >= target)
-        done = done | (jnp.bool_(stop) & (v >= target))
-        carry = WalkCarry(xy=xy, hm=hm, guided=gs, done=done, used=used, reached=reached, key=key, v=v)
+        done = done | (stop & (v >= target))
+        carry = c._replace(xy=xy, hm=hm, done=done, used=used, reached=reached, v=v)
         return carry, WalkFrame(v=v, xy=xy, seen=seen_frac(hm))
 
-    return _WalkFns(init=init, body=body, seen_frac=seen_frac)
+    def body(d, params, path, target, stop, c: WalkCarry, t):
+        nxt, gs = move(params, path, c, t)
+        return advance(d, c._replace(guided=gs), nxt, target, stop)
+
+    return _WalkFns(move=move, advance=advance, body=body)
 
 
-_STATIC = ("spec", "cspec", "r_static", "threshold", "tol", "stop")
+_STATIC = ("spec", "cspec", "r_static", "threshold")
 
 
-@partial(jax.jit, static_argnums=(0, 4), static_argnames=_STATIC)
-def _init_batch(scene, data, keys, v_demo, cfg, *, spec, cspec, r_static, threshold, tol, stop):
-    fns = _fns(scene, cfg, spec, cspec, r_static, threshold, tol, stop)
-    c = jax.vmap(lambda d, k: fns.init(d, k, v_demo))(data, keys)
-    return c, jax.vmap(fns.seen_frac)(c.hm)
+class _LookCarry(NamedTuple):
+    """The fields of ``WalkCarry`` the policy-free ``advance`` reads and writes (the ``GuidedState`` and the key
+    stay out, so its program does not depend on the policy's buffer)."""
+
+    xy: jax.Array
+    hm: Heightmap
+    done: jax.Array
+    used: jax.Array
+    reached: jax.Array
+    v: jax.Array
 
 
-@partial(jax.jit, static_argnums=(0, 6), static_argnames=_STATIC)
-def _step_batch(scene, data, params, path, v_demo, carry, cfg, t, *, spec, cspec, r_static, threshold, tol, stop):
-    body = _fns(scene, cfg, spec, cspec, r_static, threshold, tol, stop).body
-    return jax.vmap(lambda d, c: body(d, params, path, v_demo, c, t))(data, carry)
+@partial(jax.jit, static_argnums=(0, 6), static_argnames=("spec", "threshold"))
+def _look_batch(scene, data, carry: _LookCarry, nxt, target, stop, cfg, *, spec, threshold):
+    """Every policy's frame (and frame 0): the render, fusion and stop rule of ``_fns``' ``advance`` for K
+    scenes, one compiled program per scene, grid, height and yaw (``cfg`` is ``_look_cfg``'s)."""
+    adv = _fns(scene, cfg, spec, spec, None, threshold).advance
+    return jax.vmap(lambda d, c, n: adv(d, c, n, target, stop))(data, carry, nxt)
 
 
-@partial(jax.jit, static_argnums=(0, 6), static_argnames=_STATIC)
-def _scan_batch(scene, data, params, path, v_demo, carry, cfg, *, spec, cspec, r_static, threshold, tol, stop):
-    body = _fns(scene, cfg, spec, cspec, r_static, threshold, tol, stop).body
+@partial(jax.jit, static_argnums=(0, 4), static_argnames=("spec", "cspec", "r_static"))
+def _move_batch(scene, params, path, carry, cfg, t, *, spec, cspec, r_static):
+    """The policy's move of ``_fns`` for K scenes (``cfg`` is ``_program_cfg``'s)."""
+    move = _fns(scene, cfg, spec, cspec, r_static, None).move
+    return jax.vmap(lambda c: move(params, path, c, t))(carry)
+
+
+@partial(jax.jit, static_argnums=(0, 7), static_argnames=_STATIC)
+def _scan_batch(scene, data, params, path, target, stop, carry, cfg, *, spec, cspec, r_static, threshold):
+    body = _fns(scene, cfg, spec, cspec, r_static, threshold).body
 
     def one(d, c):
-        return jax.lax.scan(lambda cc, t: body(d, params, path, v_demo, cc, t), c, jnp.arange(1, cfg.steps + 1))
+        return jax.lax.scan(lambda cc, t: body(d, params, path, target, stop, cc, t), c,
+                            jnp.arange(1, cfg.steps + 1))
 
     return jax.vmap(one)(data, carry)
 
@@ -511,34 +528,53 @@ def _program_cfg(cfg: ExploreConfig) -> ExploreConfig:
     return c
 
 
-def _run(scene, data, params, path, keys, cfg, v_demo, **static):
-    """Frame 0 then ``cfg.steps`` moves: one ``lax.scan`` (``cfg.use_scan``) or a Python loop over one jitted,
-    vmapped step (the default: XLA:CPU runs the renderer's convolutions inside a while loop ~8x slower).
-    Both give the same numbers."""
-    # the first frame does not depend on the policy: one compiled program for all policies
-    icfg = dataclasses.replace(cfg, policy="scripted", steps=0, pred_threshold=0.0, fallback_weight=0.0,
-                               distance_power=0.0, goal="centroid", coverage_slack=0.0, coverage_fov=1.0,
-                               use_scan=False)
-    istatic = dict(static, cspec=static["spec"], r_static=None)
-    carry, seen0 = _init_batch(scene, data, keys, v_demo, icfg, **istatic)
-    v0, xy0 = carry.v, carry.xy
+def _look_cfg(cfg: ExploreConfig) -> ExploreConfig:
+    """``cfg`` as ``_look_batch`` reads it: only the TCP height and yaw; every policy, budget, buffer and stop
+    rule shares one compiled render-and-fuse program."""
+    return ExploreConfig(policy="scripted", height=cfg.height, yaw=cfg.yaw, **_GUIDED_ONLY)
+
+
+def _run(scene, data, params, path, keys, cfg, v_demo, *, spec, cspec, r_static, threshold, tol, stop):
+    """Frame 0 then ``cfg.steps`` moves: one ``lax.scan`` (``cfg.use_scan``) or a Python loop over the jitted,
+    vmapped move of the policy and the jitted, vmapped frame shared by all policies (the default: XLA:CPU
+    runs the renderer's convolutions inside a while loop ~8x slower). Both give the same numbers. The stop
+    rule ``(tol, stop)`` enters the programs as traced values (target V, flag)."""
+    static = dict(spec=spec, cspec=cspec, r_static=r_static, threshold=threshold)
+    K = keys.shape[0]
+    target = (1.0 - tol) * v_demo
+    stop_ = jnp.bool_(stop)
+    lcfg = _look_cfg(cfg)
+    # frame 0: the shared frame program from an empty map, not yet done, nothing fused
+    start = jnp.broadcast_to(jnp.asarray(cfg.start_xy, jnp.float32), (K, 2))
+    hm0 = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (K,) + a.shape), empty_heightmap(spec))
+    zeros_k = jnp.zeros(K, jnp.int32)
+    lc = _LookCarry(xy=start, hm=hm0, done=jnp.zeros(K, bool), used=zeros_k, reached=jnp.zeros(K, bool), v=zeros_k)
+    gs0 = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (K,) + a.shape), GuidedState.empty(cfg.buffer))
+    # committed like the later steps' inputs (else each program lowers twice: arj.sim.on_model_device)
+    data, lc, start, gs0, keys = on_model_device(scene, (data, lc, start, gs0, keys))
+    lc, f0 = _look_batch(scene, data, lc, start, target, stop_, lcfg, spec=spec, threshold=threshold)
+    carry = WalkCarry(xy=lc.xy, hm=lc.hm, guided=gs0, done=lc.done, used=lc.used, reached=lc.reached, key=keys,
+                      v=lc.v)
     if cfg.steps == 0:
-        vs = jnp.zeros((v0.shape[0], 0), jnp.int32)
-        xys = jnp.zeros((v0.shape[0], 0, 2), jnp.float32)
-        ss = jnp.zeros((v0.shape[0], 0), jnp.float32)
+        vs = jnp.zeros((K, 0), jnp.int32)
+        xys = jnp.zeros((K, 0, 2), jnp.float32)
+        ss = jnp.zeros((K, 0), jnp.float32)
     elif cfg.use_scan:
-        carry, frames = _scan_batch(scene, data, params, path, v_demo, carry, _program_cfg(cfg), **static)
+        carry, frames = _scan_batch(scene, data, params, path, target, stop_, carry, _program_cfg(cfg), **static)
         vs, xys, ss = frames.v, frames.xy, frames.seen
     else:
         outs, pcfg = [], _program_cfg(cfg)
         for t in range(1, cfg.steps + 1):
-            carry, o = _step_batch(scene, data, params, path, v_demo, carry, pcfg, jnp.int32(t), **static)
+            nxt, gs = _move_batch(scene, params, path, carry, pcfg, jnp.int32(t), spec=spec, cspec=cspec,
+                                  r_static=r_static)
+            lc = _LookCarry(*(getattr(carry, n) for n in _LookCarry._fields))
+            lc, o = _look_batch(scene, data, lc, nxt, target, stop_, lcfg, spec=spec, threshold=threshold)
+            carry = carry._replace(guided=gs, **lc._asdict())
             outs.append(o)
         vs, xys, ss = (jnp.stack([getattr(o, n) for o in outs], 1) for n in WalkFrame._fields)
-    v_trace = jnp.concatenate([v0[:, None], vs], 1)
-    xy_trace = jnp.concatenate([xy0[:, None], xys], 1)
-    seen_trace = jnp.concatenate([seen0[:, None], ss], 1)
-    target = (1.0 - static["tol"]) * v_demo
+    v_trace = jnp.concatenate([f0.v[:, None], vs], 1)
+    xy_trace = jnp.concatenate([f0.xy[:, None], xys], 1)
+    seen_trace = jnp.concatenate([f0.seen[:, None], ss], 1)
     return ExploreResult(carry.hm, carry.used, v_trace, xy_trace, seen_trace, carry.reached, jnp.float32(target))
 
 

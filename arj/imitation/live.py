@@ -256,7 +256,7 @@ def replay(scene, data, T_start, actions, cfg: LiveConfig = LiveConfig()):
     control periods, then replay ``actions`` float[T, 7] open-loop. Returns the batched final ``mjx.Data``.
 
     Runs as one compiled program per scene structure and padded size (``arj.sim.physics.replay_shapes``: at
-    least 4 scenes, T padded to a multiple of 32 rows that are never executed), so the demo check (K = 1),
+    least 4 scenes, T padded to a multiple of 1024 rows that are never executed), so the demo check (K = 1),
     live batches of up to 4 scenes and demos of other lengths reuse one compile; the padded scenes are copies
     of the last one and are dropped."""
     actions = sim.check_action(actions)
@@ -266,9 +266,10 @@ def replay(scene, data, T_start, actions, cfg: LiveConfig = LiveConfig()):
     k, n_act = int(T_start.shape[0]), int(actions.shape[0])
     k_pad, t_pad = sim.replay_shapes(k, n_act, data)
     acts = jnp.zeros((t_pad, 7), jnp.float32).at[:n_act].set(actions)
-    final = _replay_batch(scene, sim.model_for(scene, data), sim.pad_scenes(data, k_pad), sim.pad_scenes(T_start, k_pad),
-                          acts, jnp.int32(n_act), jnp.int32(cfg.move_steps), jnp.float32(cfg.v_max),
-                          jnp.float32(cfg.w_max))
+    args = sim.on_model_device(scene, (sim.pad_scenes(data, k_pad), sim.pad_scenes(T_start, k_pad), acts,
+                                       jnp.int32(n_act), jnp.int32(cfg.move_steps), jnp.float32(cfg.v_max),
+                                       jnp.float32(cfg.w_max)))
+    final = _replay_batch(scene, sim.model_for(scene, data), *args)
     return final if k_pad == k else jax.tree_util.tree_map(lambda a: a[:k], final)
 
 
@@ -330,8 +331,9 @@ def replay_trajectory(scene, data, T_start, actions, cfg: LiveConfig = LiveConfi
     if K < 1 or T_start.shape != (K, 4, 4):
         raise ValueError(f"T_start.shape={tuple(T_start.shape)}, data.qpos.shape={tuple(data.qpos.shape)}: "
                          "expected batched scenes (K, nq) and one start pose (K, 4, 4) per scene")
-    return _replay_trajectory_batch(scene, data, T_start, actions, int(cfg.move_steps), jnp.float32(cfg.v_max),
-                                    jnp.float32(cfg.w_max))
+    data, T_start, actions, v_max, w_max = sim.on_model_device(
+        scene, (data, T_start, actions, jnp.float32(cfg.v_max), jnp.float32(cfg.w_max)))
+    return _replay_trajectory_batch(scene, data, T_start, actions, int(cfg.move_steps), v_max, w_max)
 
 
 def check_demo_period(scene, demo: Demo) -> None:
@@ -486,8 +488,9 @@ def explore_scan(scene, data, demo: Demo, T_world_ee=None, cfg: LiveConfig = Liv
     T_world_ee = jnp.asarray(T_world_ee, jnp.float32)
     sensing = None if sensing is None or sensing.exact else sensing
     v_target = jnp.float32(demo.v_demo if stop else jnp.inf)
-    return _explore_batch(scene, data, T_world_ee, demo.spec, v_target,
-                          jnp.float32(cfg.area_tolerance), float(demo.object_threshold), sensing,
+    data, T_world_ee, v_target, tol = sim.on_model_device(scene, (data, T_world_ee, v_target,
+                                                                  jnp.float32(cfg.area_tolerance)))
+    return _explore_batch(scene, data, T_world_ee, demo.spec, v_target, tol, float(demo.object_threshold), sensing,
                           cfg.robust_fusion, cfg.level)
 
 

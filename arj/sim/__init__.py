@@ -20,7 +20,7 @@ from arj.sim.gripper import (GripperConfig, GripperInfo, camera_pose, check_acti
 from arj.sim.scene import (START_HEIGHT, Scene, SceneInfo, default_workspace, heightmap_spec, live_data,
                            make_scene, object_pose, object_T, render_mask, reset, sample_distractor_poses,
                            sample_live_poses, set_distractor_poses, set_object_pose, check_object_names,
-                           check_distractor_poses)
+                           check_distractor_poses, on_model_device)
 from arj.sim.clutter import PARK, ClutterConfig, clutter_kinds, footprint_gap, is_parked, parked_poses, sample_clutter
 from arj.sim.tasks import (ReachError, button_depression, button_pressed, drawer_opened, drawer_opening,
                            gripper_closed, mug_lifted,
@@ -28,8 +28,8 @@ from arj.sim.tasks import (ReachError, button_depression, button_pressed, drawer
 from arj.sim.scan import (Scan, default_scan_height, default_scan_poses, fuse_scan, ortho_heightmap, render_views,
                           scan, scan_poses)
 from arj.sim.camera import DepthRender, render_depth, render_depth_scenes
-from arj.sim.physics import (batched_move_to_pose, batched_rollout, batched_step, make_batched_step, model_for,
-                             pad_scenes, replay_shapes, with_mjx_model)
+from arj.sim.physics import (ACTION_ROWS_MULTIPLE, MIN_SCENES, batched_move_to_pose, batched_rollout, batched_step,
+                             make_batched_step, model_for, pad_scenes, replay_shapes, with_mjx_model)
 
 __all__ = [
     "OBJECT_NAMES", "REACH_OBJECTS", "TASK_OBJECTS", "DistractorInfo", "ObjectInfo", "add_object", "object_info",
@@ -40,7 +40,7 @@ __all__ = [
     "START_HEIGHT", "Scene", "SceneInfo", "default_workspace", "heightmap_spec", "live_data", "make_scene",
     "object_pose", "object_T", "render_mask", "reset", "sample_distractor_poses", "sample_live_poses",
     "set_distractor_poses", "set_object_pose",
-    "check_distractor_poses", "PARK", "ClutterConfig", "clutter_kinds", "footprint_gap", "is_parked", "parked_poses",
+    "check_distractor_poses", "on_model_device", "PARK", "ClutterConfig", "clutter_kinds", "footprint_gap", "is_parked", "parked_poses",
     "sample_clutter",
     "ReachError", "button_depression", "button_pressed", "drawer_opened", "drawer_opening", "gripper_closed",
     "mug_lifted",
@@ -48,6 +48,6 @@ __all__ = [
     "Scan", "default_scan_height", "default_scan_poses", "fuse_scan", "ortho_heightmap", "render_views", "scan",
     "scan_poses",
     "DepthRender", "render_depth", "render_depth_scenes",
-    "batched_move_to_pose", "batched_rollout", "batched_step", "make_batched_step", "model_for", "pad_scenes",
+    "ACTION_ROWS_MULTIPLE", "MIN_SCENES", "batched_move_to_pose", "batched_rollout", "batched_step", "make_batched_step", "model_for", "pad_scenes",
     "replay_shapes", "with_mjx_model",
 ]

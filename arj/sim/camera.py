@@ -64,6 +64,7 @@ import numpy as np
 from jax import lax
 
 from arj.geometry import DEFAULT_MAX_DEPTH, Intrinsics, check_finite, check_intrinsics, einsum
+from arj.parallel import commit_to_one_device
 from arj.sim import meshcast
 
 __all__ = ["DepthRender", "GeomTable", "geom_table", "render_depth", "render_depth_scenes",
@@ -741,8 +742,9 @@ def render_geoms(table: GeomTable, geom_xpos, geom_xmat, T_world_cam, intrinsics
                          mesh_images=_largest_divisor_at_most(B, max(1, chunk // (H * W))))
         arrays = meshcast.MeshArrays(*(jnp.asarray(a) for a in mesh.arrays))
     ids = np.asarray(table.ids)
-    return _render(jnp.asarray(table.size, jnp.float32), jnp.asarray(table.rgba, jnp.float32),
-                   xpos[:, ids], xmat[:, ids], T, light, arrays, st)
+    args = commit_to_one_device((jnp.asarray(table.size, jnp.float32), jnp.asarray(table.rgba, jnp.float32),
+                                 xpos[:, ids], xmat[:, ids], T, light, arrays))
+    return _render(*args, st)
 
 
 def render_depth(model, data, T_world_cam, intrinsics: Intrinsics, *, max_depth: float = DEFAULT_MAX_DEPTH,

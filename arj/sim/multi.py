@@ -213,7 +213,8 @@ def multi_live_data(ms: MultiScene, poses):
     p = jnp.asarray(poses, jnp.float32)
     if p.ndim != 3:
         raise ValueError(f"poses.shape={tuple(p.shape)}: expected (K, {len(ms.task.objects)}, 3)")
-    return _live(ms, check_multi_poses(ms.task, p, p.shape[0]))
+    p = check_multi_poses(ms.task, p, p.shape[0])
+    return _sc.on_model_device(ms.scene, _live(ms, p))
 
 
 def multi_demo_data(ms: MultiScene, qpos, mocap_pos, mocap_quat):

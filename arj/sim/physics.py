@@ -19,11 +19,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from arj.sim import gripper as _gr
+from arj.sim.scene import on_model_device
 
 __all__ = ["batched_step", "batched_rollout", "batched_move_to_pose", "make_batched_step", "MAX_VMAP", "max_vmap",
            "with_mjx_model", "model_for", "replay_shapes", "pad_scenes", "ACTION_ROWS_MULTIPLE", "MIN_SCENES"]
 
-ACTION_ROWS_MULTIPLE = 32  # replayed action sequences are padded to a multiple of this many rows (never executed)
+ACTION_ROWS_MULTIPLE = 1024  # replayed action sequences are padded to a multiple of this many rows (never executed;
+# 28 KB): every demo of up to 51.2 s at 20 Hz -- the studies' single- and multi-step demos all -- shares one program
 MIN_SCENES = 4             # smaller replay batches are padded to this many scenes (copies of the last one)
 
 
@@ -117,6 +119,7 @@ def batched_step(scene, data, actions):
     a = _gr.check_action(actions)
     if a.ndim != 2:
         raise ValueError(f"actions.shape={tuple(a.shape)}: expected (K, 7)")
+    data, a = on_model_device(scene, (data, a))
     return _bstep(scene, model_for(scene, data), data, a)
 
 
@@ -132,6 +135,7 @@ def batched_rollout(scene, data, actions):
     a = _gr.check_action(actions)
     if a.ndim != 3:
         raise ValueError(f"actions.shape={tuple(a.shape)}: expected (K, T, 7)")
+    data, a = on_model_device(scene, (data, a))
     return _broll(scene, model_for(scene, data), data, a)
 
 
@@ -147,7 +151,8 @@ def batched_move_to_pose(scene, data, T_target, g=0.0, n_steps: int = 40):
     T = jnp.asarray(T_target, jnp.float32)
     if T.ndim != 3 or T.shape[1:] != (4, 4):
         raise ValueError(f"T_target.shape={tuple(T.shape)}: expected (K, 4, 4)")
-    return _bmove(scene, model_for(scene, data), data, T, jnp.float32(g), int(n_steps))
+    data, T, g = on_model_device(scene, (data, T, jnp.float32(g)))
+    return _bmove(scene, model_for(scene, data), data, T, g, int(n_steps))
 
 
 def make_batched_step(scene, chunk: int | None = None):

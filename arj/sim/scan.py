@@ -101,6 +101,7 @@ def render_views(scene, data, T_world_ee, *, max_depth: float = SCAN_MAX_DEPTH, 
     if T.ndim != 3 or T.shape[1:] != (4, 4):
         raise ValueError(f"T_world_ee.shape={tuple(T.shape)}: expected (N, 4, 4)")
     check_finite("T_world_ee", T, "finite TCP poses (m)")
+    data, T = _sc.on_model_device(scene, (data, T))
     depth, gray, T_cam = _render(scene, data, T, max_depth=float(max_depth), chunk=int(_cam.default_chunk(chunk)),
                                  with_gripper=bool(with_gripper))
     return Scan(depth, gray, T_cam, T)

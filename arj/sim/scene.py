@@ -31,6 +31,7 @@ import numpy as np
 from mujoco import mjx
 
 from arj.geometry import HeightmapSpec, yaw_of
+from arj.parallel import commit_to_one_device
 from arj.sim import gripper as _gr
 from arj.sim.clutter import PARK, add_clutter
 from arj.sim.catalog import add_object, check_name as _check_name, object_info, object_label
@@ -40,7 +41,7 @@ from arj.sim.objects import (BIT_TABLE, DEFAULT_WORKSPACE, GROUP_DISTRACTOR, GRO
 __all__ = ["Scene", "SceneInfo", "SceneIds", "make_scene", "default_workspace", "set_object_pose", "object_pose",
            "object_T", "reset", "live_data", "sample_live_poses", "heightmap_spec", "set_distractor_poses",
            "sample_distractor_poses", "placed_extents", "check_object_names", "hold_root", "root_qpos", "START_HEIGHT", "render_mask",
-           "joint_qpos", "check_distractor_poses"]
+           "joint_qpos", "check_distractor_poses", "on_model_device"]
 
 START_HEIGHT = 0.5  # m, TCP height at the start of the interaction (thesis 5.2.1)
 TABLE_RGBA = (0.33, 0.55, 0.35, 1.0)
@@ -367,6 +368,17 @@ def reset(scene: Scene, pose=None, T_ee=None, g=0.0):
     return _reset_jit(scene, scene.data0, pose, T_ee, g)
 
 
+def on_model_device(scene, tree):
+    """``tree`` (a pytree of arrays: a batched ``mjx.Data``, poses, actions) committed to the device that holds
+    ``scene.mjx_model``, unless one of its arrays is laid over several devices (then it is returned as it is).
+
+    MJX commits the model and ``data0`` to a device, while a jitted program fed only host arrays returns
+    uncommitted arrays; a program lowers to different code for committed and uncommitted inputs (sharding
+    annotations), so without this one physics or exploration program compiled twice: once for data derived
+    from ``data0`` (the demo), once for ``live_data``'s (``arj.parallel.commit_to_one_device``)."""
+    return commit_to_one_device(tree, like=scene.mjx_model)
+
+
 @partial(jax.jit, static_argnums=0)
 def _live(scene, poses):
     return jax.vmap(lambda p: _reset(scene, scene.data0, p))(poses)
@@ -403,8 +415,9 @@ def live_data(scene: Scene, poses, distractor_poses=None):
     if poses.ndim != 2 or poses.shape[1] != 3:
         raise ValueError(f"poses.shape={tuple(poses.shape)}: expected (n, 3) = (x, y, yaw) per scene")
     if distractor_poses is None:
-        return _live(scene, poses)
-    return _live_cluttered(scene, poses, check_distractor_poses(scene, distractor_poses, poses.shape[0]))
+        return on_model_device(scene, _live(scene, poses))
+    return on_model_device(scene, _live_cluttered(scene, poses,
+                                                  check_distractor_poses(scene, distractor_poses, poses.shape[0])))
 
 
 def sample_live_poses(key, n: int, object_name: str, workspace: float | None = None,
