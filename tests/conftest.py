@@ -4,6 +4,27 @@ import os
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MUJOCO_GL", "disable")
 
+
+def _unbounded_tracing_caches() -> None:
+    """JAX's tracing caches (``weakref_lru_cache``, 2,048 entries each) without their size bound, for this test
+    process only. Why: a program's lowered code dedups calls by jaxpr identity, so once a long-running worker
+    has filled a cache, an evicted entry re-traced mid-program becomes a second copy of a private function; the
+    code differs, its persistent-cache key differs, and the same physics program (~25 s) compiled again in
+    every worker that had run other modules first. Must run before ``jax`` is imported."""
+    try:
+        from jaxlib import weakref_lru_cache as lib
+    except ImportError:
+        return
+    made = lib.weakref_lru_cache
+
+    def unbounded(context, fn, maxsize=None, *args, **kwargs):
+        return made(context, fn, None, *args, **kwargs)
+
+    lib.weakref_lru_cache = unbounded
+
+
+_unbounded_tracing_caches()
+
 from arj.jaxcache import enable_compilation_cache  # noqa: E402
 
 enable_compilation_cache()

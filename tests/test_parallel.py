@@ -66,3 +66,12 @@ def test_commit_to_one_device_makes_host_and_device_inputs_lower_alike():
     assert like[0].devices() == dev[0].devices()
     assert commit_to_one_device(()) == ()
     assert jax.jit(lambda a: commit_to_one_device((a, 2 * a))[1])(jnp.ones(2)).tolist() == [2.0, 2.0]   # traced
+
+
+def test_the_suite_runs_with_unbounded_tracing_caches():
+    """tests/conftest.py lifts JAX's tracing-cache bound before jax is imported (a full cache made one physics
+    program lower to other code, and compile again, in workers that had run other modules); a JAX release that
+    builds its caches another way fails here instead of silently compiling programs twice."""
+    from jax._src import pjit
+
+    assert pjit._infer_params_cached.cache_info().maxsize == -1
