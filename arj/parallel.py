@@ -18,7 +18,8 @@ import numpy as np
 
 from arj.config import ConfigError
 
-__all__ = ["select_devices", "make_mesh", "shard_leading", "pad_leading", "padded_size"]
+__all__ = ["select_devices", "make_mesh", "shard_leading", "pad_leading", "padded_size", "spans_devices",
+           "commit_to_one_device"]
 
 
 def select_devices(devices=None) -> list:
@@ -86,6 +87,13 @@ def pad_leading(x, size: int) -> np.ndarray:
     return np.concatenate([x, np.repeat(x[-1:], size - x.shape[0], axis=0)], axis=0)
 
 
+def spans_devices(tree) -> bool:
+    """Whether any array of the pytree ``tree`` is laid over more than one device (a sharded batch)."""
+    import jax
+
+    return any(len(getattr(getattr(a, "sharding", None), "device_set", ())) > 1 for a in jax.tree_util.tree_leaves(tree))
+
+
 def commit_to_one_device(tree, like=None):
     """``tree`` (a pytree of arrays) committed to one device: the device of ``like``'s first array when given
     (e.g. an ``mjx.Model``), else of ``tree``'s first committed array, else ``jax.devices()[0]``. A ``tree``
@@ -102,7 +110,7 @@ def commit_to_one_device(tree, like=None):
         return tree
     if any(isinstance(a, jax.core.Tracer) for a in leaves):
         return tree
-    if any(len(getattr(getattr(a, "sharding", None), "device_set", ())) > 1 for a in leaves):
+    if spans_devices(leaves):
         return tree
     refs = jax.tree_util.tree_leaves(like) if like is not None else \
         [a for a in leaves if isinstance(a, jax.Array) and a.committed]

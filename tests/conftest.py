@@ -30,13 +30,18 @@ from arj.jaxcache import enable_compilation_cache  # noqa: E402
 enable_compilation_cache()
 
 
-def _log_compiles(path: str) -> None:
+def _log_path() -> str:
+    """``ARJ_COMPILE_LOG``'s file for this process: ``<file>.<xdist worker>`` (``.main`` without xdist)."""
+    return f"{os.environ['ARJ_COMPILE_LOG']}.{os.environ.get('PYTEST_XDIST_WORKER', 'main')}"
+
+
+def _log_compiles() -> None:
     """With ``ARJ_COMPILE_LOG=<file>``: append ``test<TAB>function<TAB>seconds<TAB>kind`` for every trace, lowering
     and XLA compilation (or persistent-cache load; kind ``trace`` / ``lower`` / ``compile``) to
     ``<file>.<worker>``: where the suite's time goes."""
     from jax import monitoring
 
-    out = f"{path}.{os.environ.get('PYTEST_XDIST_WORKER', 'main')}"
+    out = _log_path()
 
     kinds = {"/jax/core/compile/backend_compile_duration": "compile", "/jax/core/compile/jaxpr_trace_duration":
              "trace", "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower"}
@@ -51,7 +56,7 @@ def _log_compiles(path: str) -> None:
 
 
 if os.environ.get("ARJ_COMPILE_LOG"):
-    _log_compiles(os.environ["ARJ_COMPILE_LOG"])
+    _log_compiles()
 
 
 import gc  # noqa: E402
@@ -88,7 +93,7 @@ def _free_compiled_programs_when_code_memory_runs_short():
     yield
     maps = _mapped_regions()
     if os.environ.get("ARJ_COMPILE_LOG"):
-        with open(f"{os.environ['ARJ_COMPILE_LOG']}.{os.environ.get('PYTEST_XDIST_WORKER', 'main')}", "a") as f:
+        with open(_log_path(), "a") as f:
             f.write(f"#maps\t{maps}\t{maps > _CLEAR_AT_MAPS}\n")
     if maps > _CLEAR_AT_MAPS:
         import jax

@@ -65,6 +65,7 @@ def test_commit_to_one_device_makes_host_and_device_inputs_lower_alike():
     like = commit_to_one_device(host, like=dev)
     assert like[0].devices() == dev[0].devices()
     assert commit_to_one_device(()) == ()
+    assert not parallel.spans_devices(host) and not parallel.spans_devices(dev) and not parallel.spans_devices(())
     assert jax.jit(lambda a: commit_to_one_device((a, 2 * a))[1])(jnp.ones(2)).tolist() == [2.0, 2.0]   # traced
 
 

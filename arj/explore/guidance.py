@@ -553,8 +553,7 @@ def _run(scene, data, params, path, keys, cfg, v_demo, *, spec, cspec, r_static,
     # committed like the later steps' inputs (else each program lowers twice: arj.sim.on_model_device)
     data, lc, start, gs0, keys = on_model_device(scene, (data, lc, start, gs0, keys))
     lc, f0 = _look_batch(scene, data, lc, start, target, stop_, lcfg, spec=spec, threshold=threshold)
-    carry = WalkCarry(xy=lc.xy, hm=lc.hm, guided=gs0, done=lc.done, used=lc.used, reached=lc.reached, key=keys,
-                      v=lc.v)
+    carry = WalkCarry(guided=gs0, key=keys, **lc._asdict())
     if cfg.steps == 0:
         vs = jnp.zeros((K, 0), jnp.int32)
         xys = jnp.zeros((K, 0, 2), jnp.float32)

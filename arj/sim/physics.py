@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from arj.parallel import spans_devices
 from arj.sim import gripper as _gr
 from arj.sim.scene import on_model_device
 
@@ -66,16 +67,10 @@ def with_mjx_model(scene, model):
     return dataclasses.replace(scene, mjx_model=model)
 
 
-def _sharded(tree) -> bool:
-    leaf = jax.tree_util.tree_leaves(tree)[0]
-    sharding = getattr(leaf, "sharding", None)
-    return sharding is not None and len(getattr(sharding, "device_set", ())) > 1
-
-
 def model_for(scene, data):
     """``scene.mjx_model`` placed where ``data`` is: replicated over its devices when ``data`` is laid over
     several (a jitted call's arguments must share devices), else as it is."""
-    if not _sharded(data):
+    if not spans_devices(data):
         return scene.mjx_model
     devices = sorted(jax.tree_util.tree_leaves(data)[0].sharding.device_set, key=lambda d: d.id)
     mesh = jax.sharding.Mesh(np.asarray(devices), ("devices",))
@@ -91,7 +86,7 @@ def replay_shapes(k: int, t: int, data=None) -> tuple[int, int]:
     for name, v, lo in (("k", k, 1), ("t", t, 0)):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
             raise ValueError(f"{name}={v!r}: expected an integer >= {lo} ({'scenes' if name == 'k' else 'action rows'})")
-    k_pad = int(k) if (data is not None and _sharded(data)) else max(int(k), MIN_SCENES)
+    k_pad = int(k) if (data is not None and spans_devices(data)) else max(int(k), MIN_SCENES)
     t_pad = max(1, -(-int(t) // ACTION_ROWS_MULTIPLE)) * ACTION_ROWS_MULTIPLE
     return k_pad, t_pad
 
