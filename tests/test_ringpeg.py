@@ -248,3 +248,11 @@ def test_claim_rows_verdicts_on_synthetic_seeds():
     one = {k: v[:1] for k, v in table([0.1] * 5).items()}
     assert verdict(claim_rows(one), "mimo_most_ood_sensitive")["verdict"] == "inconclusive"   # one seed: no CI
     assert claim_rows({k: v for k, v in table([0.1] * 5).items() if k != "mimo"}) == []
+
+
+def test_seed_values_are_the_per_seed_metrics_the_figures_spread():
+    """``seed_values`` (what Figures 4.8 / 4.10 draw the seed spread from) is [seeds, outputs] in seed order."""
+    runs = [{"sor": {o: {"std_change_pct": 10.0 * k + j} for j, o in enumerate(ringpeg.OUTPUTS)}} for k in range(3)]
+    v = ringpeg.seed_values({"mimo": runs}, "mimo", "sor", "std_change_pct")
+    assert v.shape == (3, 3) and v.dtype == np.float64
+    np.testing.assert_array_equal(v, [[0, 1, 2], [10, 11, 12], [20, 21, 22]])

@@ -22,7 +22,8 @@ OOD set.
 
 Seeds (``seeds``, default 1): the data sets are rendered once (``seed``) and every method is trained
 ``seeds`` times through one compiled program with keys ``train_key(config, name, k)``. ``metrics``,
-``predictions`` and the figures are seed 0's (the single-seed study's); ``summary_over_seeds`` holds every
+``predictions`` and the figures are seed 0's (the single-seed study's), the figures with the spread over the
+seeds drawn on them (``seed_values``: R's range, std-change min-max bars, min-max bands); ``summary_over_seeds`` holds every
 headline number per seed with its mean and 95 % t interval, and ``claims`` / ``claims_table`` the verdict on
 each claim of Chapter 4 (``arj.experiments._ringpeg_claims``: reproduced / not reproduced / inconclusive).
 
@@ -62,7 +63,7 @@ from arj.uq.verdict import seed_ci
 __all__ = ["DataConfig", "NetConfig", "TrainConfig", "DeepEnsembleConfig", "McDropoutConfig", "MimoConfig",
            "RingpegConfig", "METHODS", "SETS", "OOD_SETS", "OUTPUTS", "Datasets", "make_datasets", "label_scale",
            "method_for", "net_for", "hyper_for", "settings_for", "train_key", "predict_key", "compile_train",
-           "train_method", "predict_images", "evaluate",
+           "train_method", "predict_images", "evaluate", "seed_values",
            "check_resume", "run", "main"]
 
 METHODS = ("deep_ensemble", "mc_dropout", "mimo")
@@ -706,7 +707,8 @@ def run(config: RingpegConfig | None = None, out_dir=None, progress: bool = True
             plt = pyplot_or_none()
             if plt is not None:
                 _progress("drawing figures", progress)
-                results["figures"] = _figures(plt, config, data, preds_all, labels_rep, results["metrics"], out)
+                results["figures"] = _figures(plt, config, data, preds_all, labels_rep, results["metrics"], out,
+                                              seed_metrics, [per_seed[k][1] for k in range(config.seeds)])
     results["timing"]["total_s"] = time.perf_counter() - t_start
     if out is not None:
         atomic_write_json(out / "results.json", results)
@@ -723,9 +725,21 @@ def _save(plt, fig, path: Path) -> str:
     return path.name
 
 
-def _figures(plt, config, data, preds, labels, metrics, out: Path) -> list[str]:
+def seed_values(seed_metrics: dict, name: str, s: str, key: str) -> np.ndarray:
+    """float64[n_seeds, 3]: metric ``key`` (e.g. ``"std_change_pct"``, ``"pearson_r"``) of method ``name`` on set
+    ``s`` for each training seed (rows) and output x, y, yaw (columns); ``seed_metrics[name]`` is the list of
+    per-seed ``evaluate`` dicts. The figures draw its spread over the seeds."""
+    return np.asarray([[m[s][o][key] for o in OUTPUTS] for m in seed_metrics[name]], np.float64)
+
+
+def _figures(plt, config, data, preds, labels, metrics, out: Path, seed_metrics=None, seed_preds=None) -> list[str]:
+    """The study's figures from seed 0's predictions ``preds``; with several training seeds (``seed_metrics``,
+    ``seed_preds``: one entry per seed) the spread over the seeds is drawn too: the range of R in Figure 4.8's
+    titles, the mean with min-max bars and one dot per seed in Figure 4.10, a band of the seeds' min-max std
+    along each OOD set in Figure 4.11."""
     files = []
     methods = list(config.methods)
+    n_seeds = len(seed_preds) if seed_preds else 1
 
     # Figures 4.7 / 4.9: example inputs, one row per set
     cols = 6
@@ -753,7 +767,11 @@ def _figures(plt, config, data, preds, labels, metrics, out: Path) -> list[str]:
                 ss = np.linspace(std[:, j].min(), std[:, j].max(), 10)
                 ax.plot(ss, fit["slope"] * ss + fit["intercept"], "--k", lw=1)
             r = metrics[name]["id"][o]["pearson_r"]
-            ax.set_title(f"{LABELS[name]}: {o}  R = {r:.2f}", fontsize=9)
+            spread = ""
+            if n_seeds > 1:
+                rs = seed_values(seed_metrics, name, "id", "pearson_r")[:, j]
+                spread = f" ({n_seeds} seeds: {rs.min():.2f} to {rs.max():.2f})"
+            ax.set_title(f"{LABELS[name]}: {o}  R = {r:.2f}{spread}", fontsize=9)
             ax.set_xlabel(f"predicted std ({UNITS[j]})"), ax.set_ylabel(f"|error| ({UNITS[j]})")
     files.append(_save(plt, fig, out / "fig4_8_error_std.png"))
 
@@ -763,10 +781,19 @@ def _figures(plt, config, data, preds, labels, metrics, out: Path) -> list[str]:
     for i, s in enumerate(OOD_SETS):
         for j, name in enumerate(methods):
             ax = axes[i, j]
-            v = [metrics[name][s][o]["std_change_pct"] for o in OUTPUTS]
-            ax.bar(OUTPUTS, v, color=["C0", "C1", "C2"])
+            if n_seeds > 1:   # mean over the seeds, min-max bar, one dot per seed
+                v = seed_values(seed_metrics, name, s, "std_change_pct")
+                mid = v.mean(0)
+                ax.bar(OUTPUTS, mid, color=["C0", "C1", "C2"],
+                       yerr=np.stack([mid - v.min(0), v.max(0) - mid]), capsize=3)
+                for j in range(len(OUTPUTS)):
+                    ax.plot(np.full(n_seeds, j), v[:, j], "o", color="k", ms=2.5)
+                title = f"{s}: {LABELS[name]} (mean of {n_seeds} seeds)"
+            else:
+                ax.bar(OUTPUTS, [metrics[name][s][o]["std_change_pct"] for o in OUTPUTS], color=["C0", "C1", "C2"])
+                title = f"{s}: {LABELS[name]}"
             ax.axhline(0, color="k", lw=0.8)
-            ax.set_title(f"{s}: {LABELS[name]}", fontsize=9), ax.set_ylabel("std change vs ID (%)")
+            ax.set_title(title, fontsize=9), ax.set_ylabel("std change vs ID (%)")
     files.append(_save(plt, fig, out / "fig4_10_std_change.png"))
 
     # Figure 4.11: x-offset error / std profiles along each OOD set, ID mean +/- 2 std bands shaded
@@ -782,8 +809,13 @@ def _figures(plt, config, data, preds, labels, metrics, out: Path) -> list[str]:
             t = np.arange(err.shape[0])
             for v, col in ((e_id, "0.6"), (s_id[:, 0], "0.8")):
                 ax.axhspan(max(v.mean() - 2 * v.std(), 0.0), v.mean() + 2 * v.std(), color=col, alpha=0.5, lw=0)
+            if n_seeds > 1:   # the seeds' min-max of std x and |error x| along the set
+                for col, per in (("C3", [np.abs(labels[s][:, 0] - p[name][s][0][:, 0]) for p in seed_preds]),
+                                 ("C0", [p[name][s][1][:, 0] for p in seed_preds])):
+                    ax.fill_between(t, np.min(per, 0), np.max(per, 0), color=col, alpha=0.2, lw=0)
             ax.plot(t, err, "-", color="C3", lw=0.8, label="|error x|")
-            ax.plot(t, std[:, 0], "-", color="C0", lw=0.8, label="std x")
+            ax.plot(t, std[:, 0], "-", color="C0", lw=0.8,
+                    label="std x" + (f" (seed 0; band: {n_seeds} seeds)" if n_seeds > 1 else ""))
             ax.set_title(f"{s}: {LABELS[name]}", fontsize=9), ax.set_xlabel("frame"), ax.set_ylabel("cm")
             if i == 0 and j == 0:
                 ax.legend(fontsize=7, loc="upper right")
