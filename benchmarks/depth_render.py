@@ -206,7 +206,7 @@ def agreement(depth, cd):
     )
 
 
-def run_case(name, m, d, intr, B, chunk, reps, check, max_depth=2.0, seed=0, c_reps=3, poses=None):
+def run_case(name, m, d, intr, B, chunk, reps, check, max_depth=2.0, seed=0, c_reps=3, poses=None, cull=None):
     import jax
     import jax.numpy as jnp
     from mujoco import mjx
@@ -219,8 +219,10 @@ def run_case(name, m, d, intr, B, chunk, reps, check, max_depth=2.0, seed=0, c_r
     xmat = jnp.broadcast_to(jnp.asarray(dd.geom_xmat)[None], (B,) + dd.geom_xmat.shape)
     Tj = jnp.asarray(T, jnp.float32)
 
+    cull = dict(CULL if cull is None else cull)
+
     def f(xpos, xmat, T):
-        return camera.render_geoms(table, xpos, xmat, T, intr, max_depth=max_depth, chunk=chunk)
+        return camera.render_geoms(table, xpos, xmat, T, intr, max_depth=max_depth, chunk=chunk, **cull)
 
     t0 = time.perf_counter()
     compiled = jax.jit(f).lower(xpos, xmat, Tj).compile()
@@ -246,7 +248,7 @@ def run_case(name, m, d, intr, B, chunk, reps, check, max_depth=2.0, seed=0, c_r
     n_tri = int(table.mesh.n_triangles) if table.mesh is not None else 0
     res = dict(case=name, name=name, triangles=n_tri,
                triangles_in_view_min=int(triangles_in_view(m, d, T, intr).min()) if n_tri else 0,
-               width=intr.width, height=intr.height, batch=B, ngeom=len(table.types), chunk=chunk,
+               width=intr.width, height=intr.height, batch=B, ngeom=len(table.types), chunk=chunk, **cull,
                arj_ms_per_image=1e3 * sec / B, c_ms_per_image=1e3 * c_sec,
                ratio_vs_c=(sec / B) / c_sec, images_per_s=B / sec, compile_s=compile_s,
                bytes_per_ray=temp / rays if temp >= 0 else None, temp_bytes=temp,
@@ -259,6 +261,47 @@ def run_case(name, m, d, intr, B, chunk, reps, check, max_depth=2.0, seed=0, c_r
     return res
 
 
+CULL = dict(cull=True, band_rows=None, cull_group=None)  # render_geoms' culling arguments (set by main)
+
+
+def sweep(clutter, mug, intr, B, chunks, band_rows, groups, reps):
+    """images/s of the cluttered and mug scenes (no C, no agreement check) for every chunk x band_rows x
+    cull_group, and unculled per chunk: a list of dicts, fastest cluttered first."""
+    import jax
+    import jax.numpy as jnp
+    from mujoco import mjx
+    from arj.sim import camera
+
+    out = []
+    scenes = []
+    for name, (m, d) in (("cluttered", clutter), ("mug", mug)):
+        mm, dd = mjx.put_model(m), mjx.put_data(m, d)
+        scenes.append((name, camera.geom_table(mm),
+                       jnp.broadcast_to(jnp.asarray(dd.geom_xpos)[None], (B,) + dd.geom_xpos.shape),
+                       jnp.broadcast_to(jnp.asarray(dd.geom_xmat)[None], (B,) + dd.geom_xmat.shape)))
+    Tj = jnp.asarray(camera_poses(B, 0), jnp.float32)
+    configs = [dict(chunk=c, cull=False) for c in chunks]
+    configs += [dict(chunk=c, cull=True, band_rows=b, cull_group=g) for c in chunks for b in band_rows for g in groups]
+    for cfg in configs:
+        row = dict(cfg)
+        for name, table, xpos, xmat in scenes:
+            kw = dict(cfg)
+            f = jax.jit(lambda xpos, xmat, T: camera.render_geoms(table, xpos, xmat, T, intr, max_depth=2.0, **kw))
+            t0 = time.perf_counter()
+            comp = f.lower(xpos, xmat, Tj).compile()
+            row[name + "_compile_s"] = time.perf_counter() - t0
+            jax.block_until_ready(comp(xpos, xmat, Tj))
+            times = []
+            for _ in range(reps):
+                t0 = time.perf_counter()
+                jax.block_until_ready(comp(xpos, xmat, Tj))
+                times.append(time.perf_counter() - t0)
+            row[name + "_images_per_s"] = B / float(np.median(times))
+        print("# sweep", json.dumps(row), file=sys.stderr)
+        out.append(row)
+    return sorted(out, key=lambda r: -r["cluttered_images_per_s"])
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--gpu", action="store_true", help="GPU throughput mode (batch 1024 @ 320x180, 4096 @ 64x64)")
@@ -266,6 +309,14 @@ def main(argv=None):
     ap.add_argument("--chunk", type=int, default=None, help="rays per tile (default: camera.default_chunk(): 8192 on CPU, 2**22 on GPU)")
     ap.add_argument("--reps", type=int, default=7)
     ap.add_argument("--check", type=int, default=16, help="images per case compared with C")
+    ap.add_argument("--no-cull", action="store_true", help="render_geoms(cull=False): every geom on every pixel")
+    ap.add_argument("--band-rows", type=int, default=None, help="render_geoms(band_rows=...) (default: its own)")
+    ap.add_argument("--cull-group", type=int, default=None, help="render_geoms(cull_group=...) (default: its own)")
+    ap.add_argument("--sweep", action="store_true",
+                    help="only time cluttered and mug (no C) over chunks x band rows x cull groups (see --sweep-*)")
+    ap.add_argument("--sweep-chunks", default=None, help="comma-separated rays per tile (default: the backend's)")
+    ap.add_argument("--sweep-band-rows", default="none,10,12,15,20,30", help="none: render_geoms' default")
+    ap.add_argument("--sweep-groups", default="2,4,8")
     args = ap.parse_args(argv)
 
     import jax
@@ -279,19 +330,30 @@ def main(argv=None):
     mug = build_scene("mug")
     mesh = build_scene("mesh")
     full, small = d435(320, 180), d435(64, 64)
+    CULL.update(cull=not args.no_cull, band_rows=args.band_rows, cull_group=camera.default_cull_group(args.cull_group))
+    if args.sweep:
+        ints = lambda a: [None if v == "none" else int(v) for v in a.split(",")]  # noqa: E731
+        chunks = ints(args.sweep_chunks) if args.sweep_chunks else [camera.default_chunk()]
+        rows = sweep(clutter, mug, full, 1024 if args.gpu else args.batch, chunks, ints(args.sweep_band_rows),
+                     ints(args.sweep_groups), args.reps)
+        print(json.dumps(dict(device=dev.platform, device_kind=dev.device_kind, jax=jax.__version__, sweep=rows)))
+        return
+    nocull = dict(cull=False, band_rows=None, cull_group=None)
     if args.gpu:
         chunk = args.chunk or camera.GPU_CHUNK
         top = run_case("cluttered", *clutter, full, 1024, chunk, args.reps, args.check)
         cases = [run_case("mug", *mug, full, 1024, chunk, args.reps, args.check),
                  run_case("cluttered_64x64", *clutter, small, 4096, chunk, args.reps, args.check),
                  run_case("mug_64x64", *mug, small, 4096, chunk, args.reps, args.check),
-                 run_case("mesh", *mesh, full, 1024, chunk, args.reps, args.check, poses=look_at_poses)]
+                 run_case("mesh", *mesh, full, 1024, chunk, args.reps, args.check, poses=look_at_poses),
+                 run_case("cluttered_nocull", *clutter, full, 1024, chunk, args.reps, args.check, cull=nocull)]
     else:
         chunk = args.chunk or camera.DEFAULT_CHUNK
         top = run_case("cluttered", *clutter, full, args.batch, chunk, args.reps, args.check)
         cases = [run_case("mug", *mug, full, args.batch, chunk, args.reps, args.check),
                  run_case("cluttered_b1", *clutter, full, 1, chunk, args.reps, 1),
-                 run_case("mesh", *mesh, full, args.batch, chunk, args.reps, args.check, poses=look_at_poses)]
+                 run_case("mesh", *mesh, full, args.batch, chunk, args.reps, args.check, poses=look_at_poses),
+                 run_case("cluttered_nocull", *clutter, full, args.batch, chunk, args.reps, args.check, cull=nocull)]
     for c in [top] + cases:
         print(f"# {c['case']:>16} {c['width']}x{c['height']} B={c['batch']:5d}: {c['arj_ms_per_image']:.3f} ms/img "
               f"({c['images_per_s']:.0f} img/s), C {c['c_ms_per_image']:.3f} ms/img, ratio {c['ratio_vs_c']:.3f}, "

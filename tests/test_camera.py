@@ -251,6 +251,62 @@ def test_tiling_does_not_change_the_result():
         assert np.mean(np.asarray(o.geom_id) == np.asarray(outs[0].geom_id)) >= 0.999
 
 
+def _band_candidates(table, dd, T, intr, band_rows):
+    """bool[B, H // band_rows, G]: arj.sim.camera's culling decision (geom may be hit in that band of rows)."""
+    B, ids = T.shape[0], np.asarray(table.ids)
+    xpos = jnp.broadcast_to(jnp.asarray(dd.geom_xpos, jnp.float32)[ids][None], (B, len(ids), 3))
+    xmat = jnp.broadcast_to(jnp.asarray(dd.geom_xmat, jnp.float32).reshape(-1, 3, 3)[ids][None], (B, len(ids), 3, 3))
+    p, M, _ = camera._params(table.types, table.size, xpos, xmat, jnp.asarray(T, jnp.float32))
+    st = camera._Static(types=tuple(table.types), ids=tuple(int(i) for i in ids), fx=intr.fx, fy=intr.fy, cx=intr.cx,
+                        cy=intr.cy, width=intr.width, height=intr.height, imgs_per_tile=1, rows_per_tile=1,
+                        max_depth=2.0, with_rgb=False, shaded=False, ambient=0.3, band_rows=band_rows,
+                        cull_margin=camera.CULL_MARGIN_PX)
+    size = jnp.broadcast_to(jnp.asarray(table.size)[None], (B,) + tuple(table.size.shape))
+    return np.asarray(camera._band_candidates(st, p, M, size))
+
+
+def test_culling_culls_and_changes_no_bit(monkeypatch):
+    """render_geoms' culling (a band of rows casts only the geoms whose screen rectangle reaches it), on a
+    cluttered scene at tilted poses, close up, and with a geom reaching behind the cameras, in both tile layouts
+    (bands = row tiles, or 3 bands per row tile; whole-image tiles of bands sorted by their candidates):
+
+    * equals, bit for bit, the same caster culling nothing (an infinite rectangle margin);
+    * equals the unculled caster (``cull=False``, other XLA kernels) to float32 rounding, ids exactly;
+    * culls most (band, geom) pairs, and every pixel's hit geom is a candidate of its row; that check fails
+      with rectangles 2 px too tight (so it catches a bound that is too tight)."""
+    rng = np.random.default_rng(11)
+    xml = random_scene_xml(rng, n=18, types=("box", "sphere", "capsule", "ellipsoid", "cylinder"))
+    xml = xml.replace("</worldbody>", '<geom name="pole" type="box" size="0.01 0.012 0.6" pos="0.06 0.02 0.3" '
+                                      'euler="5 8 0"/></worldbody>')  # reaches above every camera: never culled
+    m, d, mm, dd = build(xml)
+    intr = d435(64, 36)
+    close_up = np.asarray(pose_from_xyzrpy([0.05], [0.0], [0.12], [np.pi + 0.3], [0.2], [0.7]))
+    T = np.concatenate([random_cameras(rng, 5), close_up])
+    for chunk, bands in ((64 * 6, (None, 2)), (None, (None,))):
+        with monkeypatch.context() as mp:
+            mp.setattr(camera, "CULL_MARGIN_PX", float("inf"))
+            every = render_depth(mm, dd, T, intr, max_depth=2.0, chunk=chunk)
+        ref = render_depth(mm, dd, T, intr, max_depth=2.0, chunk=chunk, cull=False)
+        np.testing.assert_allclose(np.asarray(every.depth), np.asarray(ref.depth), rtol=0, atol=2e-6)
+        np.testing.assert_array_equal(np.asarray(every.geom_id), np.asarray(ref.geom_id))
+        for band_rows in bands:
+            out = render_depth(mm, dd, T, intr, max_depth=2.0, chunk=chunk, band_rows=band_rows)
+            for a, b in zip(out[:3], every[:3]):
+                np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert np.mean(np.asarray(ref.geom_id) >= 0) > 0.5 and len(np.unique(np.asarray(ref.geom_id))) >= 8
+    table = camera.geom_table(mm)
+    cand = _band_candidates(table, dd, T, intr, 1)  # one band per row
+    assert cand.mean() < 0.5, cand.mean()  # culling happens
+    pole = list(table.ids).index(m.geom("pole").id)
+    assert cand[..., pole].all()  # a geom reaching behind the camera is never culled
+    local = np.searchsorted(table.ids, np.asarray(ref.geom_id))  # table index of each pixel's hit geom
+    b, v, u = np.nonzero(np.asarray(ref.geom_id) >= 0)
+    assert cand[b, v, local[b, v, u]].all()  # conservative: the geom seen at a pixel is a candidate of its row
+    monkeypatch.setattr(camera, "CULL_MARGIN_PX", -2.0)
+    tight = _band_candidates(table, dd, T, intr, 1)
+    assert not tight[b, v, local[b, v, u]].all()
+
+
 def test_default_chunk_follows_the_backend():
     """chunk=None is the backend's tile size (8192 rays on CPU, 2**22 on GPU); an explicit chunk is kept."""
     import jax

@@ -34,6 +34,21 @@ low ``id_bits`` bits replaced by the index) so a single min-reduction over geoms
 costs at most ``2**(id_bits-1)`` float32 ulps of depth (about 2e-6 m at 1 m for 32 geoms). Tiles of
 ``chunk`` rays are iterated with ``lax.map`` so XLA temporaries stay bounded (a few bytes per ray).
 
+Culling (issue 19; ``cull=True``, the default): pass 1 runs per band of ``band_rows`` image rows (12 by default)
+over only the primitive geoms that may reach the band. Per image, each
+geom's bounding box in its own frame (sphere (r, r, r), capsule (r, r, h + r), cylinder (r, r, h), ellipsoid and
+box ``size``, finite plane (sx, sy, 0)) is projected by its 8 corners into a pixel rectangle, widened by
+``CULL_MARGIN_PX``; a geom with a corner behind or within ``CULL_NEAR`` of the camera plane, an infinite plane,
+or NaN is never culled. Per band and type the candidates come first among that type's geoms, their parameters
+are gathered into the band's slots, and a tile casts only as many groups of ``cull_group`` slots of each type as
+its band with the most candidates of that type needs (a ``lax.fori_loop`` of data-dependent length, one fused
+kernel per step): every candidate is cast, a non-candidate in a slot is cast exactly too, so the result is the
+same caster's without culling, bit for bit. Whole-image tiles take the bands sorted by their number of
+candidates, so that a tile's bands need about the same number of slots (otherwise every tile holds some band
+through the middle of the scene); the packed image is put back in order before meshes and decoding.
+``cull=False`` is the unculled caster (``_tile_packed``; other kernels, so float32 rounding may differ in the
+last packed bit).
+
 Meshes (``arj.sim.meshcast``, docs/simulation.md): the triangles of every mesh geom are gathered once per
 model into ``GeomTable.mesh``. Per image, every triangle is moved to the camera frame and its pixel bounding
 box cut into ``stamp x stamp`` blocks; each block's pixels are tested with three edge functions (the planes
@@ -70,7 +85,7 @@ from arj.sim import meshcast
 __all__ = ["DepthRender", "GeomTable", "geom_table", "render_depth", "render_depth_scenes",
            "render_geoms", "default_chunk", "DEFAULT_CHUNK", "GPU_CHUNK",
            "PLANE", "SPHERE", "CAPSULE", "ELLIPSOID", "CYLINDER", "BOX", "MESH", "SUPPORTED_TYPES",
-           "MESH_STAMP", "MESH_SLOTS"]
+           "MESH_STAMP", "MESH_SLOTS", "BAND_ROWS", "CULL_GROUP", "GPU_CULL_GROUP", "default_cull_group"]
 
 # mjtGeom values
 PLANE, HFIELD, SPHERE, CAPSULE, ELLIPSOID, CYLINDER, BOX, MESH, SDF = 0, 1, 2, 3, 4, 5, 6, 7, 8
@@ -88,6 +103,13 @@ DEFAULT_AMBIENT = 0.3
 GEOMS_PER_KERNEL = 16  # geoms fused into one kernel; the running packed minimum chains the kernels of a tile
 MESH_STAMP = 4  # pixels: triangles are rasterised in blocks of MESH_STAMP x MESH_STAMP pixels (arj.sim.meshcast)
 MESH_SLOTS = 4096  # blocks per image per step of the mesh raster loop
+# image rows per culling band: on the 2-core CPU 10, 12 and 20 (tiles of one band) ran alike; for whole-image
+# GPU tiles a model of the benchmark's bands put 10-12 ahead of 20 (fewer candidates per band)
+BAND_ROWS = 12
+# geoms of one type per kernel of the culled caster (CPU, GPU): a kernel casts this many geoms, of which some
+# may be culled in the band; on the 2-core CPU 2 was faster than 1, 3, 4 and 8 (cluttered scene, batch 16)
+CULL_GROUP = 2
+GPU_CULL_GROUP = 4
 
 
 def default_chunk(chunk=None) -> int:
@@ -96,6 +118,14 @@ def default_chunk(chunk=None) -> int:
     if chunk is None:
         return DEFAULT_CHUNK if jax.default_backend() == "cpu" else GPU_CHUNK
     return chunk
+
+
+def default_cull_group(cull_group=None) -> int:
+    """Geoms per kernel of the culled caster: ``cull_group`` itself, or (None) ``CULL_GROUP`` on the CPU
+    backend and ``GPU_CULL_GROUP`` on any other."""
+    if cull_group is None:
+        return CULL_GROUP if jax.default_backend() == "cpu" else GPU_CULL_GROUP
+    return cull_group
 
 
 class DepthRender(NamedTuple):
@@ -150,6 +180,11 @@ class _Static(NamedTuple):
     stamp: int = MESH_STAMP
     slots: int = MESH_SLOTS
     mesh_images: int = 1  # images rasterised together (one lax.map step)
+    cull: bool = False  # pass 1 per band of rows over the geoms that may reach it (_cast_bands)
+    band_rows: int = 0  # rows per culling band (divides height)
+    bands_per_tile: int = 1
+    cull_group: int = 4  # slots per kernel of the culled caster
+    cull_margin: float = 1.0  # pixels added around a geom's screen rectangle (CULL_MARGIN_PX)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -453,6 +488,13 @@ def _id_bits(n: int) -> int:
     return max(1, int(math.ceil(math.log2(max(n, 2)))))
 
 
+def _pack(num, den, hit, gid, low):
+    """Packed hit of one geom: depth bits with the low ``id_bits`` bits replaced by ``gid`` (the geom's table
+    index, an int or an int32 broadcast against the tile), ``_MISS`` where it is not hit."""
+    bits = lax.bitcast_convert_type(num / den, jnp.int32) & np.int32(0x7FFFFFFF)
+    return jnp.where(hit, (bits & ~low) | gid, _MISS)
+
+
 def _tile_packed(st: _Static, x, y, p, M, inside, size, go):
     """Nearest hit of one tile, packed: int32[ipt, TH, W] = depth bits with the geom index in the low
     ``id_bits`` bits (``_MISS`` where nothing is hit). x: float32[1, 1, W], y: float32[1, TH, 1]; per-image
@@ -461,7 +503,8 @@ def _tile_packed(st: _Static, x, y, p, M, inside, size, go):
     Each group of ``GEOMS_PER_KERNEL`` geoms is one fused XLA kernel that is the single consumer of its
     divides and square roots. Groups after the first run inside ``lax.cond(go, ...)``: a conditional is a
     fusion boundary XLA keeps (it strips optimization barriers), and XLA:CPU stops vectorising a single
-    fusion of ~40 geoms (10x slower). Mesh geoms are skipped here (``_mesh_pass`` casts them)."""
+    fusion of ~40 geoms (10x slower). Mesh geoms are skipped here (``_mesh_pass`` casts them). This is the
+    unculled caster (``cull=False``); ``_band_tile`` is the culled one."""
     low = np.int32((1 << _id_bits(len(st.types))) - 1)
     A = x * x + y * y + 1.0
     prim = [g for g, t in enumerate(st.types) if t != MESH]
@@ -470,15 +513,156 @@ def _tile_packed(st: _Static, x, y, p, M, inside, size, go):
 
     def group(best, gs):
         for g in gs:
-            num, den, hit = _geom_hit(st.types[g], g, x, y, A, p, M, inside, size)
-            bits = lax.bitcast_convert_type(num / den, jnp.int32) & np.int32(0x7FFFFFFF)
-            packed = jnp.where(hit, (bits & ~low) | np.int32(g), _MISS)
+            packed = _pack(*_geom_hit(st.types[g], g, x, y, A, p, M, inside, size), np.int32(g), low)
             best = packed if best is None else jnp.minimum(best, packed)
         return best
 
     best = group(None, prim[:GEOMS_PER_KERNEL])
     for g0 in range(GEOMS_PER_KERNEL, len(prim), GEOMS_PER_KERNEL):
         best = lax.cond(go, partial(group, gs=prim[g0:g0 + GEOMS_PER_KERNEL]), lambda b: b, best)
+    return best
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Culling: per band of image rows, the geoms that may be hit there
+# ----------------------------------------------------------------------------------------------------------
+_CORNERS = np.array([[sx, sy, sz] for sx in (-1.0, 1.0) for sy in (-1.0, 1.0) for sz in (-1.0, 1.0)], np.float32)
+CULL_MARGIN_PX = 1.0  # pixels added on every side of a geom's screen rectangle (float32 rounding is far below)
+CULL_NEAR = 1e-4  # m: a geom with a box corner closer to the camera plane than this is never culled
+
+
+def _type_slots(types):
+    """Primitive (non-mesh) geoms by type: tuple of (type, table indices of that type), types in table order."""
+    out = {}
+    for g, t in enumerate(types):
+        if t != MESH:
+            out.setdefault(t, []).append(g)
+    return tuple((t, tuple(gs)) for t, gs in out.items())
+
+
+def _screen_rects(st: _Static, p, M, size):
+    """Conservative pixel rectangle of every geom per image: (umin, umax, vmin, vmax, bounded) each [B, G]
+    (p, M, size: [B, G, ...] as in ``_params``).
+
+    The rectangle holds the projection of the geom's bounding box in its own frame (half extents: a sphere's
+    radius thrice, a capsule's (r, r, h + r), a cylinder's (r, r, h), an ellipsoid's and a box's ``size``, a
+    finite plane's (size[0], size[1], 0)): with every corner in front of the camera, the projection of the box,
+    hence of the geom, lies in the convex hull of the projected corners. ``bounded`` is False (never cull)
+    for an infinite plane, and where a corner is within ``CULL_NEAR`` of the camera plane or behind it (then
+    the projection is unbounded), or NaN."""
+    tarr = np.asarray(st.types)
+    s = size  # [B, G, 3]
+    r = s[..., 0:1]
+    ext = jnp.where(jnp.asarray(tarr == SPHERE)[None, :, None], jnp.broadcast_to(r, s.shape), s)
+    ext = jnp.where(jnp.asarray(tarr == CAPSULE)[None, :, None],
+                    jnp.concatenate([r, r, s[..., 1:2] + r], -1), ext)
+    ext = jnp.where(jnp.asarray(tarr == CYLINDER)[None, :, None], jnp.concatenate([r, r, s[..., 1:2]], -1), ext)
+    ext = jnp.where(jnp.asarray(tarr == PLANE)[None, :, None], s * jnp.asarray([1.0, 1.0, 0.0], s.dtype), ext)
+    bounded = ~jnp.asarray(tarr == PLANE)[None] | ((s[..., 0] > 0) & (s[..., 1] > 0))  # [B, G]
+    q = jnp.asarray(_CORNERS)[None, None] * ext[:, :, None, :] - p[:, :, None, :]  # [B, G, 8, 3] local corner - p
+    cam = einsum("bgji,bgnj->bgni", M, q)  # M^T (q - p): the corner in the camera frame
+    z = cam[..., 2]
+    front = jnp.all(z > CULL_NEAR, -1)
+    zs = jnp.where(z > CULL_NEAR, z, 1.0)
+    u = cam[..., 0] / zs * st.fx + st.cx
+    v = cam[..., 1] / zs * st.fy + st.cy
+    return (jnp.min(u, -1), jnp.max(u, -1), jnp.min(v, -1), jnp.max(v, -1), bounded & front)
+
+
+def _band_candidates(st: _Static, p, M, size):
+    """bool[B, H // band_rows, G]: geom g may be hit by a ray of rows ``[k * band_rows, (k + 1) * band_rows)``
+    of image b (conservative: False only where its screen rectangle, ``st.cull_margin`` pixels wider on every
+    side, misses those rows or the image's columns; an infinite margin culls nothing)."""
+    umin, umax, vmin, vmax, bounded = _screen_rects(st, p, M, size)
+    bh, m = st.band_rows, st.cull_margin
+    lo = jnp.arange(st.height // bh, dtype=jnp.float32) * bh - m  # [nb]
+    hi = lo + (bh - 1 + 2 * m)
+    # written so that a NaN anywhere keeps the geom (every comparison with NaN is False)
+    off_img = (umax < -m) | (umin > st.width - 1 + m)
+    off = off_img[:, None, :] | (vmax[:, None, :] < lo[None, :, None]) | (vmin[:, None, :] > hi[None, :, None])
+    return ~(bounded[:, None, :] & off)
+
+
+def _cast_bands(st: _Static, x, P):
+    """Culled pass 1: packed nearest primitive hits int32[B, H, W] (as ``_tile_packed``), cast per band of
+    ``st.band_rows`` image rows over only the geoms that may reach the band.
+
+    Per band and primitive type, the geoms of that type are ordered candidates first (``_band_candidates``)
+    and their parameters gathered into the band's slots; a tile casts as many groups of ``cull_group`` slots
+    of a type as its band with the most candidates of that type needs (``_band_tile``). A slot past a band's
+    candidates holds a geom that cannot be hit there: it is cast all the same (exactly), so every candidate
+    is always cast and the result is the one of the same caster culling nothing. Tiles of several bands
+    (whole images) take the bands sorted by their number of candidates, so that bands needing few slots share
+    tiles; the packed result is put back in image order."""
+    B, G = P.shape[:2]
+    H, W, bh, bpt = st.height, st.width, st.band_rows, st.bands_per_tile
+    nbi = H // bh
+    N = B * nbi
+    n_tiles = N // bpt
+    if not _type_slots(st.types):  # meshes only: _mesh_pass casts them
+        return jnp.full((B, H, W), _MISS, jnp.int32)
+    p, M, size = P[..., 0:3], P[..., 3:12].reshape(B, G, 3, 3), P[..., 13:16]
+    cand = _band_candidates(st, p, M, size)  # [B, nbi, G]
+    gidx, cnts = [], []
+    for t, gs in _type_slots(st.types):
+        c = cand[..., np.asarray(gs)]
+        order = jnp.argsort(~c, axis=-1, stable=True)  # candidates first, each kind in table order
+        gidx.append(jnp.asarray(np.asarray(gs, np.int32))[order])
+        cnts.append(jnp.sum(c, -1, dtype=jnp.int32))
+    gidx = jnp.concatenate(gidx, -1).reshape(N, -1)  # [N, S]: table index of each slot's geom
+    cnts = jnp.stack(cnts, -1).reshape(N, -1)  # [N, n_types]
+    Pb = P[jnp.arange(B)[:, None, None], gidx.reshape(B, nbi, -1)].reshape(N, -1, P.shape[-1])  # [N, S, 16]
+    v0 = jnp.broadcast_to(jnp.arange(nbi, dtype=jnp.float32) * bh, (B, nbi)).reshape(N)
+    order = None
+    if bpt > 1:
+        order = jnp.argsort(jnp.sum(cnts, -1), stable=True)
+        Pb, gidx, cnts, v0 = Pb[order], gidx[order], cnts[order], v0[order]
+
+    def tiled(a):
+        return a.reshape((n_tiles, bpt) + a.shape[1:])
+
+    tmax = jnp.max(tiled(cnts), axis=1)  # [n_tiles, n_types]: most candidates of each type in a band of the tile
+    rows = jnp.arange(bh, dtype=jnp.float32)
+
+    def cast(a):
+        v, Pt, gt, tm = a
+        y = ((rows[None, :] + v[:, None] - st.cy) * (1.0 / st.fy))[:, :, None]  # [bpt, bh, 1]
+        return _band_tile(st, x, y, Pt, gt, tm)
+
+    packed = lax.map(cast, tuple(tiled(a) for a in (v0, Pb, gidx)) + (tmax,)).reshape(N, bh, W)
+    if order is not None:
+        packed = packed[jnp.zeros(N, jnp.int32).at[order].set(jnp.arange(N, dtype=jnp.int32))]
+    return packed.reshape(B, H, W)
+
+
+def _band_tile(st: _Static, x, y, Pt, gt, tm):
+    """One tile of the culled pass 1: int32[bpt, bh, W] packed nearest hits. Pt: float32[bpt, S, 16] slot
+    parameters (p, M, inside, size), gt: int32[bpt, S] their geoms' table indices, tm: int32[n_types] the most
+    candidates of each primitive type in a band of the tile.
+
+    Per type, a ``lax.fori_loop`` of ``ceil(tm / K)`` steps over slot groups of K = ``min(cull_group, n)``
+    slots (n: geoms of the type); a step is one fused kernel. The last group starts at ``n - K`` (it may
+    cast some geoms of the previous one again: the minimum does not change)."""
+    low = np.int32((1 << _id_bits(len(st.types))) - 1)
+    A = x * x + y * y + 1.0
+    best = jnp.full((Pt.shape[0], y.shape[-2], x.shape[-1]), _MISS, jnp.int32)
+    off = 0
+    for ti, (t, gs) in enumerate(_type_slots(st.types)):
+        n = len(gs)
+        K = min(st.cull_group, n)
+
+        def step(s, best, t=t, n=n, K=K, off=off):
+            start = jnp.minimum(s * K, n - K) + off
+            P = lax.dynamic_slice_in_dim(Pt, start, K, axis=1)
+            g = lax.dynamic_slice_in_dim(gt, start, K, axis=1)
+            p, M = P[..., 0:3], P[..., 3:12].reshape(P.shape[:-1] + (3, 3))
+            inside, size = P[..., 12] > 0.5, P[..., 13:16]
+            for k in range(K):
+                best = jnp.minimum(best, _pack(*_geom_hit(t, k, x, y, A, p, M, inside, size), g[:, k, None, None], low))
+            return best
+
+        best = lax.fori_loop(0, (tm[ti] + (K - 1)) // K, step, best)
+        off += n
     return best
 
 
@@ -613,8 +797,12 @@ def _render(size, rgba, geom_xpos, geom_xmat, T_world_cam, light, mesh_arrays, s
         pt, Mt, it, szt = unpack(Pt)
         return _tile_packed(st, x, ycoord(v), pt, Mt, it, szt, v >= 0.0)
 
-    # pass 1: one fused kernel per tile -> packed int32 (the only full-size temporary, 4 B per ray)
-    packed = lax.map(cast, tiles)
+    # pass 1: one fused kernel per tile (per slot group when culled) -> packed int32 (the only full-size
+    # temporary, 4 B per ray)
+    if st.cull:
+        packed = _cast_bands(st, x, P).reshape((-1, ipt, th, W))
+    else:
+        packed = lax.map(cast, tiles)
     # a hint to keep pass 2 out of pass 1's fusion; XLA:CPU strips it, which is why render_geoms always
     # makes >= 2 tiles (a one-trip loop is inlined, and then pass 1 no longer fuses)
     packed = lax.optimization_barrier(packed)
@@ -659,7 +847,8 @@ def _check_intrinsics(intrinsics):
 def render_geoms(table: GeomTable, geom_xpos, geom_xmat, T_world_cam, intrinsics: Intrinsics, *,
                  max_depth: float = DEFAULT_MAX_DEPTH, chunk: int | None = None, with_rgb: bool = False,
                  light=None, ambient: float = DEFAULT_AMBIENT, stamp: int = MESH_STAMP,
-                 slots: int = MESH_SLOTS) -> DepthRender:
+                 slots: int = MESH_SLOTS, cull: bool = True, band_rows: int | None = None,
+                 cull_group: int | None = None) -> DepthRender:
     """Core caster: B images, image b seeing the geoms of ``table`` posed by ``geom_xpos[b]``/``geom_xmat[b]``.
 
     Args:
@@ -678,6 +867,12 @@ def render_geoms(table: GeomTable, geom_xpos, geom_xmat, T_world_cam, intrinsics
       ambient: ambient fraction of the Lambert shading, in [0, 1].
       stamp, slots: mesh rasteriser block edge (pixels) and blocks per image per loop step (``arj.sim.meshcast``;
         speed only, not the result).
+      cull, band_rows, cull_group: speed only. ``cull``: cast each band of ``band_rows`` image rows over only
+        the primitive geoms whose screen rectangle may reach it (module docstring); the result is the one of
+        the same caster culling nothing, bit for bit. False: every geom on every pixel (``_tile_packed``: other
+        kernels, whose float32 rounding may move a depth by one packing step, ~1e-6 m). ``band_rows``: None =
+        ``BAND_ROWS``; at most a tile's rows, rounded down to a divisor of H. ``cull_group``: geoms of one type
+        per kernel; None: ``default_cull_group()`` (2 on CPU, 4 on GPU).
     Returns: ``DepthRender`` (see its docstring).
     """
     _check_intrinsics(intrinsics)
@@ -701,7 +896,9 @@ def render_geoms(table: GeomTable, geom_xpos, geom_xmat, T_world_cam, intrinsics
         raise ValueError(f"chunk={chunk!r}: expected a positive number of rays per tile")
     if not (0.0 <= float(ambient) <= 1.0):
         raise ValueError(f"ambient={ambient!r}: expected a fraction in [0, 1]")
-    for name, val in (("stamp", stamp), ("slots", slots)):
+    cull_group = default_cull_group(cull_group)
+    for name, val in (("stamp", stamp), ("slots", slots), ("cull_group", cull_group),
+                      ("band_rows", 1 if band_rows is None else band_rows)):
         if int(val) < 1:
             raise ValueError(f"{name}={val!r}: expected a positive integer")
     H, W = int(intrinsics.height), int(intrinsics.width)
@@ -734,6 +931,13 @@ def render_geoms(table: GeomTable, geom_xpos, geom_xmat, T_world_cam, intrinsics
                  fy=float(intrinsics.fy), cx=float(intrinsics.cx), cy=float(intrinsics.cy), width=W, height=H,
                  imgs_per_tile=ipt, rows_per_tile=th, max_depth=float(max_depth), with_rgb=bool(with_rgb),
                  shaded=shaded, ambient=float(ambient))
+    if cull:
+        bh = _largest_divisor_at_most(H, min(th, band_rows or BAND_ROWS))
+        n_bands = B * (H // bh)
+        # as many bands per tile as a tile's rays, at least two tiles (see above)
+        bpt = _largest_divisor_at_most(n_bands, min(max(1, ipt * th * W // (bh * W)), max(1, n_bands // 2)))
+        st = st._replace(cull=True, band_rows=bh, bands_per_tile=bpt, cull_group=int(cull_group),
+                         cull_margin=float(CULL_MARGIN_PX))
     mesh = getattr(table, "mesh", None)
     arrays = None
     if mesh is not None:
@@ -749,7 +953,8 @@ def render_geoms(table: GeomTable, geom_xpos, geom_xmat, T_world_cam, intrinsics
 
 def render_depth(model, data, T_world_cam, intrinsics: Intrinsics, *, max_depth: float = DEFAULT_MAX_DEPTH,
                  geom_mask=None, geomgroup=None, chunk: int | None = None, with_rgb: bool = False,
-                 light=None, ambient: float = DEFAULT_AMBIENT) -> DepthRender:
+                 light=None, ambient: float = DEFAULT_AMBIENT, cull: bool = True, band_rows: int | None = None,
+                 cull_group: int | None = None) -> DepthRender:
     """Render ONE scene (``data`` unbatched: ``geom_xpos[ngeom, 3]``, ``geom_xmat[ngeom, 3, 3]``) from B
     camera poses ``T_world_cam: float[B, 4, 4]`` (camera -> world, OpenCV camera frame).
 
@@ -773,12 +978,14 @@ def render_depth(model, data, T_world_cam, intrinsics: Intrinsics, *, max_depth:
     xpos_b = jnp.broadcast_to(xpos[None], (B,) + xpos.shape)
     xmat_b = jnp.broadcast_to(xmat[None], (B,) + xmat.shape)
     return render_geoms(table, xpos_b, xmat_b, T, intrinsics, max_depth=max_depth, chunk=chunk,
-                        with_rgb=with_rgb, light=light, ambient=ambient)
+                        with_rgb=with_rgb, light=light, ambient=ambient, cull=cull, band_rows=band_rows,
+                        cull_group=cull_group)
 
 
 def render_depth_scenes(model, data, T_world_cam, intrinsics: Intrinsics, *, max_depth: float = DEFAULT_MAX_DEPTH,
                         geom_mask=None, geomgroup=None, chunk: int | None = None, with_rgb: bool = False,
-                        light=None, ambient: float = DEFAULT_AMBIENT) -> DepthRender:
+                        light=None, ambient: float = DEFAULT_AMBIENT, cull: bool = True,
+                        band_rows: int | None = None, cull_group: int | None = None) -> DepthRender:
     """Render B scenes, one camera each: ``data.geom_xpos: float[B, ngeom, 3]``, ``data.geom_xmat:
     float[B, ngeom, 3, 3]`` (a vmapped ``mjx.Data``), ``T_world_cam: float[B, 4, 4]``. The model (geom types,
     sizes, colours) is shared. Other arguments and the result as ``render_depth``."""
@@ -790,4 +997,5 @@ def render_depth_scenes(model, data, T_world_cam, intrinsics: Intrinsics, *, max
         raise ValueError(f"data.geom_xpos.shape={tuple(xpos.shape)}: expected (B, ngeom, 3) (batched scenes)")
     xmat = xmat.reshape(xpos.shape[:2] + (3, 3))
     return render_geoms(table, xpos, xmat, T_world_cam, intrinsics, max_depth=max_depth, chunk=chunk,
-                        with_rgb=with_rgb, light=light, ambient=ambient)
+                        with_rgb=with_rgb, light=light, ambient=ambient, cull=cull, band_rows=band_rows,
+                        cull_group=cull_group)
