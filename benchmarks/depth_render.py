@@ -261,12 +261,12 @@ def run_case(name, m, d, intr, B, chunk, reps, check, max_depth=2.0, seed=0, c_r
     return res
 
 
-CULL = dict(cull=True, band_rows=None, cull_group=None)  # render_geoms' culling arguments (set by main)
+CULL = dict(cull=True, band_rows=None, cull_group=None, cull_cond=False)  # render_geoms' culling arguments (main)
 
 
-def sweep(clutter, mug, intr, B, chunks, band_rows, groups, reps):
+def sweep(clutter, mug, intr, B, chunks, band_rows, groups, conds, reps):
     """images/s of the cluttered and mug scenes (no C, no agreement check) for every chunk x band_rows x
-    cull_group, and unculled per chunk: a list of dicts, fastest cluttered first."""
+    cull_group x cull_cond, and unculled per chunk: a list of dicts, fastest cluttered first."""
     import jax
     import jax.numpy as jnp
     from mujoco import mjx
@@ -281,7 +281,8 @@ def sweep(clutter, mug, intr, B, chunks, band_rows, groups, reps):
                        jnp.broadcast_to(jnp.asarray(dd.geom_xmat)[None], (B,) + dd.geom_xmat.shape)))
     Tj = jnp.asarray(camera_poses(B, 0), jnp.float32)
     configs = [dict(chunk=c, cull=False) for c in chunks]
-    configs += [dict(chunk=c, cull=True, band_rows=b, cull_group=g) for c in chunks for b in band_rows for g in groups]
+    configs += [dict(chunk=c, cull=True, band_rows=b, cull_group=g, cull_cond=k) for c in chunks for b in band_rows
+                for g in groups for k in conds]
     for cfg in configs:
         row = dict(cfg)
         for name, table, xpos, xmat in scenes:
@@ -312,11 +313,13 @@ def main(argv=None):
     ap.add_argument("--no-cull", action="store_true", help="render_geoms(cull=False): every geom on every pixel")
     ap.add_argument("--band-rows", type=int, default=None, help="render_geoms(band_rows=...) (default: its own)")
     ap.add_argument("--cull-group", type=int, default=None, help="render_geoms(cull_group=...) (default: its own)")
+    ap.add_argument("--cull-cond", action="store_true", help="render_geoms(cull_cond=True)")
     ap.add_argument("--sweep", action="store_true",
                     help="only time cluttered and mug (no C) over chunks x band rows x cull groups (see --sweep-*)")
     ap.add_argument("--sweep-chunks", default=None, help="comma-separated rays per tile (default: the backend's)")
     ap.add_argument("--sweep-band-rows", default="none,10,12,15,20,30", help="none: render_geoms' default")
     ap.add_argument("--sweep-groups", default="2,4,8")
+    ap.add_argument("--sweep-conds", default="0,1", help="render_geoms(cull_cond=...): 0 loops, 1 conditionals")
     args = ap.parse_args(argv)
 
     import jax
@@ -330,15 +333,16 @@ def main(argv=None):
     mug = build_scene("mug")
     mesh = build_scene("mesh")
     full, small = d435(320, 180), d435(64, 64)
-    CULL.update(cull=not args.no_cull, band_rows=args.band_rows, cull_group=camera.default_cull_group(args.cull_group))
+    CULL.update(cull=not args.no_cull, band_rows=args.band_rows, cull_group=camera.default_cull_group(args.cull_group),
+                cull_cond=args.cull_cond)
     if args.sweep:
         ints = lambda a: [None if v == "none" else int(v) for v in a.split(",")]  # noqa: E731
         chunks = ints(args.sweep_chunks) if args.sweep_chunks else [camera.default_chunk()]
         rows = sweep(clutter, mug, full, 1024 if args.gpu else args.batch, chunks, ints(args.sweep_band_rows),
-                     ints(args.sweep_groups), args.reps)
+                     ints(args.sweep_groups), [bool(k) for k in ints(args.sweep_conds)], args.reps)
         print(json.dumps(dict(device=dev.platform, device_kind=dev.device_kind, jax=jax.__version__, sweep=rows)))
         return
-    nocull = dict(cull=False, band_rows=None, cull_group=None)
+    nocull = dict(cull=False, band_rows=None, cull_group=None, cull_cond=False)
     if args.gpu:
         chunk = args.chunk or camera.GPU_CHUNK
         top = run_case("cluttered", *clutter, full, 1024, chunk, args.reps, args.check)

@@ -268,7 +268,8 @@ def _band_candidates(table, dd, T, intr, band_rows):
 def test_culling_culls_and_changes_no_bit(monkeypatch):
     """render_geoms' culling (a band of rows casts only the geoms whose screen rectangle reaches it), on a
     cluttered scene at tilted poses, close up, and with a geom reaching behind the cameras, in both tile layouts
-    (bands = row tiles, or 3 bands per row tile; whole-image tiles of bands sorted by their candidates):
+    (bands = row tiles, or 3 bands per row tile; whole-image tiles of bands sorted by their candidates; slot
+    groups in loops or in conditionals):
 
     * equals, bit for bit, the same caster culling nothing (an infinite rectangle margin);
     * equals the unculled caster (``cull=False``, other XLA kernels) to float32 rounding, ids exactly;
@@ -277,20 +278,22 @@ def test_culling_culls_and_changes_no_bit(monkeypatch):
     rng = np.random.default_rng(11)
     xml = random_scene_xml(rng, n=18, types=("box", "sphere", "capsule", "ellipsoid", "cylinder"))
     xml = xml.replace("</worldbody>", '<geom name="pole" type="box" size="0.01 0.012 0.6" pos="0.06 0.02 0.3" '
-                                      'euler="5 8 0"/></worldbody>')  # reaches above every camera: never culled
+                                      'euler="5 8 0"/><geom name="above" type="capsule" size="0.02 0.05" '
+                                      'pos="0 0 0.9"/></worldbody>')  # pole: reaches above every camera; above: over
     m, d, mm, dd = build(xml)
     intr = d435(64, 36)
     close_up = np.asarray(pose_from_xyzrpy([0.05], [0.0], [0.12], [np.pi + 0.3], [0.2], [0.7]))
     T = np.concatenate([random_cameras(rng, 5), close_up])
-    for chunk, bands in ((64 * 6, (None, 2)), (None, (None,))):
+    for chunk, bands in ((64 * 6, (None, 2)), (None, (None, "cond"))):
         with monkeypatch.context() as mp:
             mp.setattr(camera, "CULL_MARGIN_PX", float("inf"))
             every = render_depth(mm, dd, T, intr, max_depth=2.0, chunk=chunk)
         ref = render_depth(mm, dd, T, intr, max_depth=2.0, chunk=chunk, cull=False)
         np.testing.assert_allclose(np.asarray(every.depth), np.asarray(ref.depth), rtol=0, atol=2e-6)
         np.testing.assert_array_equal(np.asarray(every.geom_id), np.asarray(ref.geom_id))
-        for band_rows in bands:
-            out = render_depth(mm, dd, T, intr, max_depth=2.0, chunk=chunk, band_rows=band_rows)
+        for band_rows in bands:  # "cond": default bands, slot groups in lax.cond chains (cull_cond)
+            kw = dict(cull_cond=True) if band_rows == "cond" else dict(band_rows=band_rows)
+            out = render_depth(mm, dd, T, intr, max_depth=2.0, chunk=chunk, **kw)
             for a, b in zip(out[:3], every[:3]):
                 np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert np.mean(np.asarray(ref.geom_id) >= 0) > 0.5 and len(np.unique(np.asarray(ref.geom_id))) >= 8
@@ -299,6 +302,7 @@ def test_culling_culls_and_changes_no_bit(monkeypatch):
     assert cand.mean() < 0.5, cand.mean()  # culling happens
     pole = list(table.ids).index(m.geom("pole").id)
     assert cand[..., pole].all()  # a geom reaching behind the camera is never culled
+    assert not cand[..., list(table.ids).index(m.geom("above").id)].any()  # one wholly behind it always is
     local = np.searchsorted(table.ids, np.asarray(ref.geom_id))  # table index of each pixel's hit geom
     b, v, u = np.nonzero(np.asarray(ref.geom_id) >= 0)
     assert cand[b, v, local[b, v, u]].all()  # conservative: the geom seen at a pixel is a candidate of its row

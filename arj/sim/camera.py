@@ -38,8 +38,8 @@ Culling (issue 19; ``cull=True``, the default): pass 1 runs per band of ``band_r
 over only the primitive geoms that may reach the band. Per image, each
 geom's bounding box in its own frame (sphere (r, r, r), capsule (r, r, h + r), cylinder (r, r, h), ellipsoid and
 box ``size``, finite plane (sx, sy, 0)) is projected by its 8 corners into a pixel rectangle, widened by
-``CULL_MARGIN_PX``; a geom with a corner behind or within ``CULL_NEAR`` of the camera plane, an infinite plane,
-or NaN is never culled. Per band and type the candidates come first among that type's geoms, their parameters
+``CULL_MARGIN_PX``; a geom with every corner behind the camera plane is culled everywhere, one with some
+corner behind or within ``CULL_NEAR`` of it, an infinite plane, or NaN nowhere. Per band and type the candidates come first among that type's geoms, their parameters
 are gathered into the band's slots, and a tile casts only as many groups of ``cull_group`` slots of each type as
 its band with the most candidates of that type needs (a ``lax.fori_loop`` of data-dependent length, one fused
 kernel per step): every candidate is cast, a non-candidate in a slot is cast exactly too, so the result is the
@@ -185,6 +185,7 @@ class _Static(NamedTuple):
     bands_per_tile: int = 1
     cull_group: int = 4  # slots per kernel of the culled caster
     cull_margin: float = 1.0  # pixels added around a geom's screen rectangle (CULL_MARGIN_PX)
+    cull_cond: bool = False  # slot groups as lax.cond chains instead of lax.fori_loops
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -541,15 +542,16 @@ def _type_slots(types):
 
 
 def _screen_rects(st: _Static, p, M, size):
-    """Conservative pixel rectangle of every geom per image: (umin, umax, vmin, vmax, bounded) each [B, G]
-    (p, M, size: [B, G, ...] as in ``_params``).
+    """Conservative pixel rectangle of every geom per image: (umin, umax, vmin, vmax, bounded, behind) each
+    [B, G] (p, M, size: [B, G, ...] as in ``_params``).
 
     The rectangle holds the projection of the geom's bounding box in its own frame (half extents: a sphere's
     radius thrice, a capsule's (r, r, h + r), a cylinder's (r, r, h), an ellipsoid's and a box's ``size``, a
     finite plane's (size[0], size[1], 0)): with every corner in front of the camera, the projection of the box,
     hence of the geom, lies in the convex hull of the projected corners. ``bounded`` is False (never cull)
     for an infinite plane, and where a corner is within ``CULL_NEAR`` of the camera plane or behind it (then
-    the projection is unbounded), or NaN."""
+    the projection is unbounded), or NaN. ``behind``: every corner is behind the camera plane (z < 0; then no
+    ray reaches the geom, since a ray's points have z = t >= 0)."""
     tarr = np.asarray(st.types)
     s = size  # [B, G, 3]
     r = s[..., 0:1]
@@ -566,21 +568,23 @@ def _screen_rects(st: _Static, p, M, size):
     zs = jnp.where(z > CULL_NEAR, z, 1.0)
     u = cam[..., 0] / zs * st.fx + st.cx
     v = cam[..., 1] / zs * st.fy + st.cy
-    return (jnp.min(u, -1), jnp.max(u, -1), jnp.min(v, -1), jnp.max(v, -1), bounded & front)
+    behind = jnp.all(z < 0.0, -1)  # the box lies behind the camera plane: no ray (z = t >= 0) reaches it
+    return (jnp.min(u, -1), jnp.max(u, -1), jnp.min(v, -1), jnp.max(v, -1), bounded & front, behind)
 
 
 def _band_candidates(st: _Static, p, M, size):
     """bool[B, H // band_rows, G]: geom g may be hit by a ray of rows ``[k * band_rows, (k + 1) * band_rows)``
     of image b (conservative: False only where its screen rectangle, ``st.cull_margin`` pixels wider on every
-    side, misses those rows or the image's columns; an infinite margin culls nothing)."""
-    umin, umax, vmin, vmax, bounded = _screen_rects(st, p, M, size)
+    side, misses those rows or the image's columns, or where it lies behind the camera; an infinite margin
+    culls nothing in front of the camera)."""
+    umin, umax, vmin, vmax, bounded, behind = _screen_rects(st, p, M, size)
     bh, m = st.band_rows, st.cull_margin
     lo = jnp.arange(st.height // bh, dtype=jnp.float32) * bh - m  # [nb]
     hi = lo + (bh - 1 + 2 * m)
     # written so that a NaN anywhere keeps the geom (every comparison with NaN is False)
     off_img = (umax < -m) | (umin > st.width - 1 + m)
     off = off_img[:, None, :] | (vmax[:, None, :] < lo[None, :, None]) | (vmin[:, None, :] > hi[None, :, None])
-    return ~(bounded[:, None, :] & off)
+    return ~((bounded[:, None, :] & off) | behind[:, None, :])
 
 
 def _cast_bands(st: _Static, x, P):
@@ -642,7 +646,9 @@ def _band_tile(st: _Static, x, y, Pt, gt, tm):
 
     Per type, a ``lax.fori_loop`` of ``ceil(tm / K)`` steps over slot groups of K = ``min(cull_group, n)``
     slots (n: geoms of the type); a step is one fused kernel. The last group starts at ``n - K`` (it may
-    cast some geoms of the previous one again: the minimum does not change)."""
+    cast some geoms of the previous one again: the minimum does not change). With ``st.cull_cond``, a chain
+    of ``lax.cond``, one per group, instead (a larger program; on GPUs XLA may run conditionals on the device,
+    in CUDA graphs, where a while loop waits for the host at every step)."""
     low = np.int32((1 << _id_bits(len(st.types))) - 1)
     A = x * x + y * y + 1.0
     best = jnp.full((Pt.shape[0], y.shape[-2], x.shape[-1]), _MISS, jnp.int32)
@@ -661,7 +667,11 @@ def _band_tile(st: _Static, x, y, Pt, gt, tm):
                 best = jnp.minimum(best, _pack(*_geom_hit(t, k, x, y, A, p, M, inside, size), g[:, k, None, None], low))
             return best
 
-        best = lax.fori_loop(0, (tm[ti] + (K - 1)) // K, step, best)
+        if st.cull_cond:  # one conditional per group (traced once each)
+            for s0 in range(-(-n // K)):
+                best = lax.cond(tm[ti] > s0 * K, partial(step, s0), lambda b: b, best)
+        else:
+            best = lax.fori_loop(0, (tm[ti] + (K - 1)) // K, step, best)
         off += n
     return best
 
@@ -848,7 +858,7 @@ def render_geoms(table: GeomTable, geom_xpos, geom_xmat, T_world_cam, intrinsics
                  max_depth: float = DEFAULT_MAX_DEPTH, chunk: int | None = None, with_rgb: bool = False,
                  light=None, ambient: float = DEFAULT_AMBIENT, stamp: int = MESH_STAMP,
                  slots: int = MESH_SLOTS, cull: bool = True, band_rows: int | None = None,
-                 cull_group: int | None = None) -> DepthRender:
+                 cull_group: int | None = None, cull_cond: bool = False) -> DepthRender:
     """Core caster: B images, image b seeing the geoms of ``table`` posed by ``geom_xpos[b]``/``geom_xmat[b]``.
 
     Args:
@@ -872,7 +882,8 @@ def render_geoms(table: GeomTable, geom_xpos, geom_xmat, T_world_cam, intrinsics
         the same caster culling nothing, bit for bit. False: every geom on every pixel (``_tile_packed``: other
         kernels, whose float32 rounding may move a depth by one packing step, ~1e-6 m). ``band_rows``: None =
         ``BAND_ROWS``; at most a tile's rows, rounded down to a divisor of H. ``cull_group``: geoms of one type
-        per kernel; None: ``default_cull_group()`` (2 on CPU, 4 on GPU).
+        per kernel; None: ``default_cull_group()`` (2 on CPU, 4 on GPU). ``cull_cond``: a ``lax.cond`` per
+        group of a type instead of one ``lax.fori_loop`` (``_band_tile``).
     Returns: ``DepthRender`` (see its docstring).
     """
     _check_intrinsics(intrinsics)
@@ -937,7 +948,7 @@ def render_geoms(table: GeomTable, geom_xpos, geom_xmat, T_world_cam, intrinsics
         # as many bands per tile as a tile's rays, at least two tiles (see above)
         bpt = _largest_divisor_at_most(n_bands, min(max(1, ipt * th * W // (bh * W)), max(1, n_bands // 2)))
         st = st._replace(cull=True, band_rows=bh, bands_per_tile=bpt, cull_group=int(cull_group),
-                         cull_margin=float(CULL_MARGIN_PX))
+                         cull_margin=float(CULL_MARGIN_PX), cull_cond=bool(cull_cond))
     mesh = getattr(table, "mesh", None)
     arrays = None
     if mesh is not None:
@@ -954,7 +965,7 @@ def render_geoms(table: GeomTable, geom_xpos, geom_xmat, T_world_cam, intrinsics
 def render_depth(model, data, T_world_cam, intrinsics: Intrinsics, *, max_depth: float = DEFAULT_MAX_DEPTH,
                  geom_mask=None, geomgroup=None, chunk: int | None = None, with_rgb: bool = False,
                  light=None, ambient: float = DEFAULT_AMBIENT, cull: bool = True, band_rows: int | None = None,
-                 cull_group: int | None = None) -> DepthRender:
+                 cull_group: int | None = None, cull_cond: bool = False) -> DepthRender:
     """Render ONE scene (``data`` unbatched: ``geom_xpos[ngeom, 3]``, ``geom_xmat[ngeom, 3, 3]``) from B
     camera poses ``T_world_cam: float[B, 4, 4]`` (camera -> world, OpenCV camera frame).
 
@@ -979,13 +990,14 @@ def render_depth(model, data, T_world_cam, intrinsics: Intrinsics, *, max_depth:
     xmat_b = jnp.broadcast_to(xmat[None], (B,) + xmat.shape)
     return render_geoms(table, xpos_b, xmat_b, T, intrinsics, max_depth=max_depth, chunk=chunk,
                         with_rgb=with_rgb, light=light, ambient=ambient, cull=cull, band_rows=band_rows,
-                        cull_group=cull_group)
+                        cull_group=cull_group, cull_cond=cull_cond)
 
 
 def render_depth_scenes(model, data, T_world_cam, intrinsics: Intrinsics, *, max_depth: float = DEFAULT_MAX_DEPTH,
                         geom_mask=None, geomgroup=None, chunk: int | None = None, with_rgb: bool = False,
                         light=None, ambient: float = DEFAULT_AMBIENT, cull: bool = True,
-                        band_rows: int | None = None, cull_group: int | None = None) -> DepthRender:
+                        band_rows: int | None = None, cull_group: int | None = None,
+                        cull_cond: bool = False) -> DepthRender:
     """Render B scenes, one camera each: ``data.geom_xpos: float[B, ngeom, 3]``, ``data.geom_xmat:
     float[B, ngeom, 3, 3]`` (a vmapped ``mjx.Data``), ``T_world_cam: float[B, 4, 4]``. The model (geom types,
     sizes, colours) is shared. Other arguments and the result as ``render_depth``."""
@@ -998,4 +1010,4 @@ def render_depth_scenes(model, data, T_world_cam, intrinsics: Intrinsics, *, max
     xmat = xmat.reshape(xpos.shape[:2] + (3, 3))
     return render_geoms(table, xpos, xmat, T_world_cam, intrinsics, max_depth=max_depth, chunk=chunk,
                         with_rgb=with_rgb, light=light, ambient=ambient, cull=cull, band_rows=band_rows,
-                        cull_group=cull_group)
+                        cull_group=cull_group, cull_cond=cull_cond)
