@@ -34,20 +34,20 @@ low ``id_bits`` bits replaced by the index) so a single min-reduction over geoms
 costs at most ``2**(id_bits-1)`` float32 ulps of depth (about 2e-6 m at 1 m for 32 geoms). Tiles of
 ``chunk`` rays are iterated with ``lax.map`` so XLA temporaries stay bounded (a few bytes per ray).
 
-Culling (issue 19; ``cull=True``, the default): pass 1 runs per band of ``band_rows`` image rows (12 by default)
-over only the primitive geoms that may reach the band. Per image, each
-geom's bounding box in its own frame (sphere (r, r, r), capsule (r, r, h + r), cylinder (r, r, h), ellipsoid and
-box ``size``, finite plane (sx, sy, 0)) is projected by its 8 corners into a pixel rectangle, widened by
-``CULL_MARGIN_PX``; a geom with every corner behind the camera plane is culled everywhere, one with some
-corner behind or within ``CULL_NEAR`` of it, an infinite plane, or NaN nowhere. Per band and type the candidates come first among that type's geoms, their parameters
-are gathered into the band's slots, and a tile casts only as many groups of ``cull_group`` slots of each type as
-its band with the most candidates of that type needs (a ``lax.fori_loop`` of data-dependent length, one fused
-kernel per step): every candidate is cast, a non-candidate in a slot is cast exactly too, so the result is the
-same caster's without culling, bit for bit. Whole-image tiles take the bands sorted by their number of
-candidates, so that a tile's bands need about the same number of slots (otherwise every tile holds some band
-through the middle of the scene); the packed image is put back in order before meshes and decoding.
-``cull=False`` is the unculled caster (``_tile_packed``; other kernels, so float32 rounding may differ in the
-last packed bit).
+Culling (issue 19; ``cull=True``, the default): pass 1 runs per band of ``band_rows`` image rows (a CPU
+tile's 20 rows; 12 rows of whole-image GPU tiles) over only the primitive geoms that may reach the band. Per image, each geom's box in its own frame
+(sphere (r, r, r), capsule (r, r, h + r), cylinder (r, r, h), ellipsoid and box ``size``, finite plane
+(sx, sy, 0)) is projected by its 8 corners into a pixel rectangle, widened by ``CULL_MARGIN_PX``; a geom with
+every corner behind the camera plane is culled everywhere, one with some corner behind or within ``CULL_NEAR``
+of it, an infinite plane, or NaN nowhere. Per band and type the candidates come first among that type's geoms,
+their parameters are gathered into the band's slots, and a tile casts only as many groups of ``cull_group``
+slots of each type as its band with the most candidates of that type needs (a ``lax.fori_loop`` of
+data-dependent length, one fused kernel per step): every candidate is cast, and a non-candidate in a slot is
+cast exactly too, so the result is the same caster's without culling, bit for bit. Whole-image tiles take the
+bands sorted by their number of candidates, so that a tile's bands need about the same number of slots
+(otherwise every tile holds some band through the middle of the scene); the packed image is put back in order
+before meshes and decoding. ``cull=False`` is the unculled caster (``_tile_packed``; other kernels, so float32
+rounding may differ in the last packed bit).
 
 Meshes (``arj.sim.meshcast``, docs/simulation.md): the triangles of every mesh geom are gathered once per
 model into ``GeomTable.mesh``. Per image, every triangle is moved to the camera frame and its pixel bounding
@@ -103,8 +103,8 @@ DEFAULT_AMBIENT = 0.3
 GEOMS_PER_KERNEL = 16  # geoms fused into one kernel; the running packed minimum chains the kernels of a tile
 MESH_STAMP = 4  # pixels: triangles are rasterised in blocks of MESH_STAMP x MESH_STAMP pixels (arj.sim.meshcast)
 MESH_SLOTS = 4096  # blocks per image per step of the mesh raster loop
-# image rows per culling band: on the 2-core CPU 10, 12 and 20 (tiles of one band) ran alike; for whole-image
-# GPU tiles a model of the benchmark's bands put 10-12 ahead of 20 (fewer candidates per band)
+# image rows per culling band of whole-image tiles (GPU): a model of the benchmark's bands put 10-12 ahead of 20
+# (fewer candidates per band); on the 2-core CPU bands of 10, 12 and 20 rows ran alike
 BAND_ROWS = 12
 # geoms of one type per kernel of the culled caster (CPU, GPU): a kernel casts this many geoms, of which some
 # may be culled in the band; on the 2-core CPU 2 was faster than 1, 3, 4 and 8 (cluttered scene, batch 16)
@@ -183,7 +183,7 @@ class _Static(NamedTuple):
     cull: bool = False  # pass 1 per band of rows over the geoms that may reach it (_cast_bands)
     band_rows: int = 0  # rows per culling band (divides height)
     bands_per_tile: int = 1
-    cull_group: int = 4  # slots per kernel of the culled caster
+    cull_group: int = CULL_GROUP  # slots per kernel of the culled caster
     cull_margin: float = 1.0  # pixels added around a geom's screen rectangle (CULL_MARGIN_PX)
     cull_cond: bool = False  # slot groups as lax.cond chains instead of lax.fori_loops
 
@@ -546,7 +546,7 @@ def _screen_rects(st: _Static, p, M, size):
     [B, G] (p, M, size: [B, G, ...] as in ``_params``).
 
     The rectangle holds the projection of the geom's bounding box in its own frame (half extents: a sphere's
-    radius thrice, a capsule's (r, r, h + r), a cylinder's (r, r, h), an ellipsoid's and a box's ``size``, a
+    (r, r, r), a capsule's (r, r, h + r), a cylinder's (r, r, h), an ellipsoid's and a box's ``size``, a
     finite plane's (size[0], size[1], 0)): with every corner in front of the camera, the projection of the box,
     hence of the geom, lies in the convex hull of the projected corners. ``bounded`` is False (never cull)
     for an infinite plane, and where a corner is within ``CULL_NEAR`` of the camera plane or behind it (then
@@ -610,7 +610,7 @@ def _cast_bands(st: _Static, x, P):
     gidx, cnts = [], []
     for t, gs in _type_slots(st.types):
         c = cand[..., np.asarray(gs)]
-        order = jnp.argsort(~c, axis=-1, stable=True)  # candidates first, each kind in table order
+        order = jnp.argsort(~c, axis=-1, stable=True)  # candidates first, each in table order
         gidx.append(jnp.asarray(np.asarray(gs, np.int32))[order])
         cnts.append(jnp.sum(c, -1, dtype=jnp.int32))
     gidx = jnp.concatenate(gidx, -1).reshape(N, -1)  # [N, S]: table index of each slot's geom
@@ -664,7 +664,8 @@ def _band_tile(st: _Static, x, y, Pt, gt, tm):
             p, M = P[..., 0:3], P[..., 3:12].reshape(P.shape[:-1] + (3, 3))
             inside, size = P[..., 12] > 0.5, P[..., 13:16]
             for k in range(K):
-                best = jnp.minimum(best, _pack(*_geom_hit(t, k, x, y, A, p, M, inside, size), g[:, k, None, None], low))
+                hit = _geom_hit(t, k, x, y, A, p, M, inside, size)
+                best = jnp.minimum(best, _pack(*hit, g[:, k, None, None], low))
             return best
 
         if st.cull_cond:  # one conditional per group (traced once each)
@@ -877,11 +878,12 @@ def render_geoms(table: GeomTable, geom_xpos, geom_xmat, T_world_cam, intrinsics
       ambient: ambient fraction of the Lambert shading, in [0, 1].
       stamp, slots: mesh rasteriser block edge (pixels) and blocks per image per loop step (``arj.sim.meshcast``;
         speed only, not the result).
-      cull, band_rows, cull_group: speed only. ``cull``: cast each band of ``band_rows`` image rows over only
+      cull, band_rows, cull_group, cull_cond: speed only. ``cull``: cast each band of ``band_rows`` image rows over only
         the primitive geoms whose screen rectangle may reach it (module docstring); the result is the one of
         the same caster culling nothing, bit for bit. False: every geom on every pixel (``_tile_packed``: other
         kernels, whose float32 rounding may move a depth by one packing step, ~1e-6 m). ``band_rows``: None =
-        ``BAND_ROWS``; at most a tile's rows, rounded down to a divisor of H. ``cull_group``: geoms of one type
+        a tile's rows where a tile holds at most ``2 * BAND_ROWS`` rows of one image (CPU), else ``BAND_ROWS``;
+        at most a tile's rows, rounded down to a divisor of H. ``cull_group``: geoms of one type
         per kernel; None: ``default_cull_group()`` (2 on CPU, 4 on GPU). ``cull_cond``: a ``lax.cond`` per
         group of a type instead of one ``lax.fori_loop`` (``_band_tile``).
     Returns: ``DepthRender`` (see its docstring).
@@ -943,7 +945,10 @@ def render_geoms(table: GeomTable, geom_xpos, geom_xmat, T_world_cam, intrinsics
                  imgs_per_tile=ipt, rows_per_tile=th, max_depth=float(max_depth), with_rgb=bool(with_rgb),
                  shaded=shaded, ambient=float(ambient))
     if cull:
-        bh = _largest_divisor_at_most(H, min(th, band_rows or BAND_ROWS))
+        # a tile of at most 2 * BAND_ROWS rows of one image (CPU) is one band: pass 1 then keeps the tiles
+        # of pass 2 (another tiling costs XLA:CPU a copy of the packed image, 4 bytes per ray)
+        one = band_rows is None and th < H and th <= 2 * BAND_ROWS
+        bh = th if one else _largest_divisor_at_most(H, min(th, band_rows or BAND_ROWS))
         n_bands = B * (H // bh)
         # as many bands per tile as a tile's rays, at least two tiles (see above)
         bpt = _largest_divisor_at_most(n_bands, min(max(1, ipt * th * W // (bh * W)), max(1, n_bands // 2)))
