@@ -45,9 +45,9 @@ slots of each type as its band with the most candidates of that type needs (a ``
 data-dependent length, one fused kernel per step): every candidate is cast, and a non-candidate in a slot is
 cast exactly too, so the result is the same caster's without culling, bit for bit. Whole-image tiles take the
 bands sorted by their number of candidates, so that a tile's bands need about the same number of slots
-(otherwise every tile holds some band through the middle of the scene); the packed image is put back in order
-before meshes and decoding. ``cull=False`` is the unculled caster (``_tile_packed``; other kernels, so float32
-rounding may differ in the last packed bit).
+(otherwise every tile holds some band through the middle of the scene); decoding gathers each tile's bands
+back (the mesh pass takes the packed image put back in order). ``cull=False`` is the unculled caster
+(``_tile_packed``; other kernels, so float32 rounding may differ in the last packed bit).
 
 Meshes (``arj.sim.meshcast``, docs/simulation.md): the triangles of every mesh geom are gathered once per
 model into ``GeomTable.mesh``. Per image, every triangle is moved to the camera frame and its pixel bounding
@@ -588,8 +588,10 @@ def _band_candidates(st: _Static, p, M, size):
 
 
 def _cast_bands(st: _Static, x, P):
-    """Culled pass 1: packed nearest primitive hits int32[B, H, W] (as ``_tile_packed``), cast per band of
-    ``st.band_rows`` image rows over only the geoms that may reach the band.
+    """Culled pass 1: packed nearest primitive hits (as ``_tile_packed``), cast per band of ``st.band_rows``
+    image rows over only the geoms that may reach the band. Returns int32[B * H // band_rows, band_rows, W]
+    and None (bands in image order), or the bands in pass 1's order and int32[B, H // band_rows] where band k
+    of image b is among them.
 
     Per band and primitive type, the geoms of that type are ordered candidates first (``_band_candidates``)
     and their parameters gathered into the band's slots; a tile casts as many groups of ``cull_group`` slots
@@ -597,14 +599,14 @@ def _cast_bands(st: _Static, x, P):
     candidates holds a geom that cannot be hit there: it is cast all the same (exactly), so every candidate
     is always cast and the result is the one of the same caster culling nothing. Tiles of several bands
     (whole images) take the bands sorted by their number of candidates, so that bands needing few slots share
-    tiles; the packed result is put back in image order."""
+    tiles (pass 2 gathers them back)."""
     B, G = P.shape[:2]
     H, W, bh, bpt = st.height, st.width, st.band_rows, st.bands_per_tile
     nbi = H // bh
     N = B * nbi
     n_tiles = N // bpt
     if not _type_slots(st.types):  # meshes only: _mesh_pass casts them
-        return jnp.full((B, H, W), _MISS, jnp.int32)
+        return jnp.full((N, bh, W), _MISS, jnp.int32), None
     p, M, size = P[..., 0:3], P[..., 3:12].reshape(B, G, 3, 3), P[..., 13:16]
     cand = _band_candidates(st, p, M, size)  # [B, nbi, G]
     gidx, cnts = [], []
@@ -634,9 +636,9 @@ def _cast_bands(st: _Static, x, P):
         return _band_tile(st, x, y, Pt, gt, tm)
 
     packed = lax.map(cast, tuple(tiled(a) for a in (v0, Pb, gidx)) + (tmax,)).reshape(N, bh, W)
-    if order is not None:
-        packed = packed[jnp.zeros(N, jnp.int32).at[order].set(jnp.arange(N, dtype=jnp.int32))]
-    return packed.reshape(B, H, W)
+    if order is None:
+        return packed, None
+    return packed, jnp.zeros(N, jnp.int32).at[order].set(jnp.arange(N, dtype=jnp.int32)).reshape(B, H // bh)
 
 
 def _band_tile(st: _Static, x, y, Pt, gt, tm):
@@ -810,14 +812,19 @@ def _render(size, rgba, geom_xpos, geom_xmat, T_world_cam, light, mesh_arrays, s
 
     # pass 1: one fused kernel per tile (per slot group when culled) -> packed int32 (the only full-size
     # temporary, 4 B per ray)
+    where = None  # culled, bands sorted: per pass-2 tile, where its bands are in pass 1's order
     if st.cull:
-        packed = _cast_bands(st, x, P).reshape((-1, ipt, th, W))
+        packed, where = _cast_bands(st, x, P)  # [N, bh, W], bands in pass 1's order
     else:
         packed = lax.map(cast, tiles)
     # a hint to keep pass 2 out of pass 1's fusion; XLA:CPU strips it, which is why render_geoms always
     # makes >= 2 tiles (a one-trip loop is inlined, and then pass 1 no longer fuses)
     packed = lax.optimization_barrier(packed)
+    if where is not None and st.mesh is not None:
+        packed, where = packed[where.reshape(-1)], None  # the mesh pass takes the image in order
     mesh_n = None
+    if where is None:
+        packed = packed.reshape((-1, ipt, th, W))
     if st.mesh is not None:
         # mesh geoms: rasterised triangles min-merged into the packed image (same packing, same geom indices)
         merged, mesh_n = _mesh_pass(st, mesh_arrays, p, M, packed.reshape(B, H, W))
@@ -826,11 +833,14 @@ def _render(size, rgba, geom_xpos, geom_xmat, T_world_cam, light, mesh_arrays, s
 
     def decode(a):
         (v, Pt, lt), best, mn = a
+        if where is not None:  # gather the tile's bands (no second full-size copy of the packed image)
+            best = packed[best].reshape((ipt, th, W))
         pt, Mt, _, szt = unpack(Pt)
         return _decode(st, best, x, ycoord(v), pt, Mt, szt, rgba, lt, mn)
 
     # pass 2: decode depth, geom id and shading tile by tile
-    depth, gid, gray, rgb = lax.map(decode, (tiles, packed, mesh_n))
+    depth, gid, gray, rgb = lax.map(decode, (tiles, packed if where is None else where.reshape(v0.shape[0], -1),
+                                             mesh_n))
 
     def fold(a):  # [n_it, ipt, th, W, ...] -> [B, H, W, ...]
         return a.reshape((B, H, W) + a.shape[4:])
