@@ -13,7 +13,13 @@ wholly inside one image's view).
 
 ``--gpu``: images/s at batch 1024 for 320 x 180 and at batch 4096 for 64 x 64 on ``jax.devices()[0]``;
 agreement with C is checked on the first ``--check`` images of each batch (C runs on the host CPU), and C's
-per-image time is measured on those.
+per-image time is measured on those. ``cluttered_cull_cond`` is the cluttered case with the other
+``cull_cond`` (slot groups in conditionals instead of loops, or back).
+
+Culling (``arj.sim.camera.render_geoms(cull=...)``): every case culls unless ``--no-cull``; ``cluttered_nocull``
+is the cluttered case with ``cull=False`` in the same run. ``--sweep`` times only arj (no C) on the cluttered
+and mug scenes over ``--sweep-chunks`` x ``--sweep-band-rows`` x ``--sweep-groups`` x ``--sweep-conds`` and
+``cull=False`` per chunk, and prints them fastest first.
 
 Agreement keys (``depth_agree_fraction``, ``hit_mismatch_fraction``, ``max_abs_diff_m``) compare with stock
 ``mj_multiRay``; the ``exact_c_*`` keys compare with ``mj_multiRay`` on a model copy with ``body_bvhadr = -1``,
@@ -350,7 +356,9 @@ def main(argv=None):
                  run_case("cluttered_64x64", *clutter, small, 4096, chunk, args.reps, args.check),
                  run_case("mug_64x64", *mug, small, 4096, chunk, args.reps, args.check),
                  run_case("mesh", *mesh, full, 1024, chunk, args.reps, args.check, poses=look_at_poses),
-                 run_case("cluttered_nocull", *clutter, full, 1024, chunk, args.reps, args.check, cull=nocull)]
+                 run_case("cluttered_nocull", *clutter, full, 1024, chunk, args.reps, args.check, cull=nocull),
+                 run_case("cluttered_cull_cond", *clutter, full, 1024, chunk, args.reps, args.check,
+                          cull=dict(CULL, cull_cond=not CULL["cull_cond"]))]
     else:
         chunk = args.chunk or camera.DEFAULT_CHUNK
         top = run_case("cluttered", *clutter, full, args.batch, chunk, args.reps, args.check)
