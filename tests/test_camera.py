@@ -297,6 +297,9 @@ def test_culling_culls_and_changes_no_bit(monkeypatch):
             for a, b in zip(out[:3], every[:3]):
                 np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert np.mean(np.asarray(ref.geom_id) >= 0) > 0.5 and len(np.unique(np.asarray(ref.geom_id))) >= 8
+    one = render_depth(mm, dd, T[-1:], intr, max_depth=2.0, band_rows=4)  # tiles of 18 rows: bands of 3, sorted
+    np.testing.assert_allclose(np.asarray(one.depth), np.asarray(ref.depth[-1:]), rtol=0, atol=2e-6)
+    assert np.mean(np.asarray(one.geom_id) == np.asarray(ref.geom_id[-1:])) >= 0.999
     table = camera.geom_table(mm)
     cand = _band_candidates(table, dd, T, intr, 1)  # one band per row
     assert cand.mean() < 0.5, cand.mean()  # culling happens

@@ -815,16 +815,16 @@ def _render(size, rgba, geom_xpos, geom_xmat, T_world_cam, light, mesh_arrays, s
     where = None  # culled, bands sorted: per pass-2 tile, where its bands are in pass 1's order
     if st.cull:
         packed, where = _cast_bands(st, x, P)  # [N, bh, W], bands in pass 1's order
+        if where is None:  # (reshaped before the barrier: after it, XLA:CPU copies the image)
+            packed = packed.reshape((-1, ipt, th, W))
     else:
         packed = lax.map(cast, tiles)
     # a hint to keep pass 2 out of pass 1's fusion; XLA:CPU strips it, which is why render_geoms always
     # makes >= 2 tiles (a one-trip loop is inlined, and then pass 1 no longer fuses)
     packed = lax.optimization_barrier(packed)
-    if where is not None and st.mesh is not None:
-        packed, where = packed[where.reshape(-1)], None  # the mesh pass takes the image in order
+    if where is not None and st.mesh is not None:  # the mesh pass takes the image in order
+        packed, where = packed[where.reshape(-1)].reshape((-1, ipt, th, W)), None
     mesh_n = None
-    if where is None:
-        packed = packed.reshape((-1, ipt, th, W))
     if st.mesh is not None:
         # mesh geoms: rasterised triangles min-merged into the packed image (same packing, same geom indices)
         merged, mesh_n = _mesh_pass(st, mesh_arrays, p, M, packed.reshape(B, H, W))
@@ -893,7 +893,7 @@ def render_geoms(table: GeomTable, geom_xpos, geom_xmat, T_world_cam, intrinsics
         the same caster culling nothing, bit for bit. False: every geom on every pixel (``_tile_packed``: other
         kernels, whose float32 rounding may move a depth by one packing step, ~1e-6 m). ``band_rows``: None =
         a tile's rows where a tile holds at most ``2 * BAND_ROWS`` rows of one image (CPU), else ``BAND_ROWS``;
-        at most a tile's rows, rounded down to a divisor of H. ``cull_group``: geoms of one type
+        rounded down to a divisor of a tile's rows. ``cull_group``: geoms of one type
         per kernel; None: ``default_cull_group()`` (2 on CPU, 4 on GPU). ``cull_cond``: a ``lax.cond`` per
         group of a type instead of one ``lax.fori_loop`` (``_band_tile``).
     Returns: ``DepthRender`` (see its docstring).
@@ -958,7 +958,7 @@ def render_geoms(table: GeomTable, geom_xpos, geom_xmat, T_world_cam, intrinsics
         # a tile of at most 2 * BAND_ROWS rows of one image (CPU) is one band: pass 1 then keeps the tiles
         # of pass 2 (another tiling costs XLA:CPU a copy of the packed image, 4 bytes per ray)
         one = band_rows is None and th < H and th <= 2 * BAND_ROWS
-        bh = th if one else _largest_divisor_at_most(H, min(th, band_rows or BAND_ROWS))
+        bh = th if one else _largest_divisor_at_most(th, band_rows or BAND_ROWS)  # pass 2 tiles hold whole bands
         n_bands = B * (H // bh)
         # as many bands per tile as a tile's rays, at least two tiles (see above)
         bpt = _largest_divisor_at_most(n_bands, min(max(1, ipt * th * W // (bh * W)), max(1, n_bands // 2)))
