@@ -12,6 +12,7 @@ Layer 0 in docs/design.md's table: these helpers were ``arj.sweep``'s (layer 4) 
 """
 from __future__ import annotations
 
+import functools
 from typing import Callable
 
 import numpy as np
@@ -19,7 +20,8 @@ import numpy as np
 from arj.config import ConfigError
 
 __all__ = ["select_devices", "make_mesh", "shard_leading", "pad_leading", "padded_size", "spans_devices",
-           "commit_to_one_device"]
+           "commit_to_one_device", "take_rows", "head_rows", "add_batch_axis", "where_rows", "stack_trees",
+           "concat_trees"]
 
 
 def select_devices(devices=None) -> list:
@@ -117,3 +119,66 @@ def commit_to_one_device(tree, like=None):
     ref = next((a for a in refs if isinstance(a, jax.Array)), None)
     device = next(iter(ref.devices())) if ref is not None else jax.devices()[0]
     return jax.device_put(tree, device)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# whole-pytree row operations, one compiled program per pytree
+# ----------------------------------------------------------------------------------------------------------
+# Outside jit, ``jax.tree_util.tree_map(lambda a: a[idx], tree)`` runs one eager op per array, and each new
+# shape / dtype of an eager op is its own XLA compilation (~50 ms with its trace and lowering; an ``mjx.Data``
+# holds ~100 arrays of different shapes). These helpers run the same ops inside one jitted program per pytree
+# structure and shapes: the same values (indexing, slicing and selection are exact), committed inputs give
+# committed outputs as the eager ops do.
+@functools.cache
+def _program(name: str):
+    """The jitted pytree helper ``name`` (made on first use: this module does not import jax at import)."""
+    import jax
+    import jax.numpy as jnp
+
+    def each(f, *trees):
+        return jax.tree_util.tree_map(f, *trees)
+
+    fns = {"take": (lambda tree, idx: each(lambda a: a[idx], tree), ()),
+           "head": (lambda tree, k: each(lambda a: a[:k], tree), (1,)),
+           "expand": (lambda tree: each(lambda a: a[None], tree), ()),
+           "where": (lambda pick, a, b: each(lambda x, y: jnp.where(pick.reshape((-1,) + (1,) * (x.ndim - 1)), y, x),
+                                             a, b), ()),
+           "stack": (lambda trees: each(lambda *a: jnp.stack(a), *trees), ()),
+           "concat": (lambda trees: each(lambda *a: jnp.concatenate(a), *trees), ())}
+    fn, static = fns[name]
+    return jax.jit(fn, static_argnums=static)
+
+
+def take_rows(tree, idx):
+    """Every array of ``tree`` (a pytree of arrays with a leading batch axis) indexed ``a[idx]`` along that
+    axis: ``idx`` an int (the axis is dropped) or int[n] (rows in that order, repeats allowed). One compiled
+    program per pytree structure and shapes."""
+    return _program("take")(tree, np.asarray(idx, np.int32))
+
+
+def head_rows(tree, k: int):
+    """Every array of ``tree`` cut to its first ``k`` rows (``a[:k]``). One compiled program per pytree and k."""
+    return _program("head")(tree, int(k))
+
+
+def add_batch_axis(tree):
+    """Every array of ``tree`` with a leading batch axis of one (``a[None]``). One compiled program per pytree."""
+    return _program("expand")(tree)
+
+
+def where_rows(pick, a, b):
+    """Pytree ``b`` in the rows where ``pick`` bool[K] holds, else ``a`` (pytrees of one structure and shapes with
+    leading axis K). One compiled program per pytree."""
+    return _program("where")(pick if hasattr(pick, "reshape") else np.asarray(pick, bool), a, b)
+
+
+def stack_trees(trees):
+    """The pytrees ``trees`` (a sequence of one structure and shapes) stacked along a new leading axis
+    (``jnp.stack`` per array). One compiled program per count, structure and shapes."""
+    return _program("stack")(list(trees))
+
+
+def concat_trees(trees):
+    """The pytrees ``trees`` (a sequence of one structure, shapes equal past the leading axis) concatenated along
+    their leading axis (``jnp.concatenate`` per array). One compiled program per count, structure and shapes."""
+    return _program("concat")(list(trees))

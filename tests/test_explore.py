@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from arj import explore as ex
+from arj import parallel
 from arj import sim
 from arj.geometry import HeightmapSpec, fuse_heightmap, object_area
 from arj.io import FileFormatError
@@ -256,7 +257,7 @@ def test_exploration_loop_traces_and_stop(drawer):
     assert np.all(np.diff(np.asarray(full.seen_trace), axis=1) >= 0)
     # frame 0 is the view from the start pose, fused on its own
     T = sim.facing_down(0.0, 0.0, sim.default_scan_height(scene), 0.0)[None]
-    d0 = jax.tree_util.tree_map(lambda a: a[0], data)
+    d0 = parallel.take_rows(data, 0)
     fr = render_views(scene, d0, T)
     hm = fuse_heightmap(fr.depth, scene.info.intrinsics, fr.T_world_cam, spec,
                         gripper_box=scene.info.gripper.gripper_box_array(), max_depth=SCAN_MAX_DEPTH)
@@ -303,7 +304,7 @@ def test_view_footprint_matches_the_rendered_view(drawer):
     scene, _, _, data = drawer
     spec = sim.heightmap_spec(scene, pixel_size=0.04)      # cells larger than the 48 x 27 camera's pixels
     h = sim.default_scan_height(scene)
-    d0 = jax.tree_util.tree_map(lambda a: a[0], data)
+    d0 = parallel.take_rows(data, 0)
     for yaw, tcp in ((0.0, (0.0, 0.0)), (0.6, (-0.1, 0.05))):
         fp = ex.view_footprint(scene, yaw, h, spec)
         fr = render_views(scene, d0, sim.facing_down(tcp[0], tcp[1], h, yaw)[None])

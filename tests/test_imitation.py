@@ -6,7 +6,7 @@ import jax
 import numpy as np
 import pytest
 
-from arj import sim
+from arj import parallel, sim
 from arj.geometry import se3_exp
 from arj.imitation.experts import Segment, expert_actions, segments_to_actions
 from arj.imitation.live import LiveConfig, align_and_repeat, record_demo
@@ -99,7 +99,7 @@ def test_one_compiled_replay_serves_other_workspaces_cameras_batches_and_lengths
     T0 = jax.vmap(lambda d: sim.ee_pose(scene, d))(data)
     acts = jnp.asarray(demo.actions[:9])
     three = live.replay(scene, data, T0, acts, LIVE)
-    one = live.replay(scene, jax.tree_util.tree_map(lambda a: a[1:2], data), T0[1:2], acts, LIVE)
+    one = live.replay(scene, parallel.take_rows(data, [1]), T0[1:2], acts, LIVE)
     assert three.qpos.shape[0] == 3 and one.qpos.shape[0] == 1
     np.testing.assert_allclose(np.asarray(one.qpos[0]), np.asarray(three.qpos[1]), atol=1e-6)
 

@@ -69,6 +69,52 @@ def test_commit_to_one_device_makes_host_and_device_inputs_lower_alike():
     assert jax.jit(lambda a: commit_to_one_device((a, 2 * a))[1])(jnp.ones(2)).tolist() == [2.0, 2.0]   # traced
 
 
+def test_row_helpers_equal_the_eager_tree_maps_and_compile_once_per_tree():
+    """take_rows / head_rows / add_batch_axis / where_rows / stack_trees / concat_trees give the values of the
+    per-array eager ops, keep the committed state of their inputs and compile one program per pytree."""
+    import jax.numpy as jnp
+
+    tm = jax.tree_util.tree_map
+    tree = {"a": jnp.arange(12.0).reshape(4, 3), "b": jnp.arange(4, dtype=jnp.int32), "c": jnp.ones((4, 2, 2), bool)}
+    other = tm(lambda x: x + 1 if x.dtype != bool else ~x, tree)
+    pick = np.array([True, False, True, False])
+
+    def same(got, want):
+        assert jax.tree_util.tree_structure(got) == jax.tree_util.tree_structure(want)
+        for g, w in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)):
+            assert g.dtype == w.dtype and g.shape == w.shape
+            np.testing.assert_array_equal(np.asarray(g), np.asarray(w))
+
+    same(parallel.take_rows(tree, [3, 0, 0]), tm(lambda x: x[np.array([3, 0, 0])], tree))
+    same(parallel.take_rows(tree, 2), tm(lambda x: x[2], tree))
+    same(parallel.take_rows(tree, -1), tm(lambda x: x[-1], tree))
+    same(parallel.head_rows(tree, 3), tm(lambda x: x[:3], tree))
+    same(parallel.add_batch_axis(tree), tm(lambda x: x[None], tree))
+    same(parallel.where_rows(pick, tree, other),
+         tm(lambda x, y: jnp.where(pick.reshape((-1,) + (1,) * (x.ndim - 1)), y, x), tree, other))
+    same(parallel.stack_trees([tree, other]), tm(lambda *x: jnp.stack(x), tree, other))
+    same(parallel.concat_trees([tree, other]), tm(lambda *x: jnp.concatenate(x), tree, other))
+    assert not parallel.take_rows(tree, 0)["a"].committed
+    dev = jax.device_put(tree, jax.devices()[0])
+    assert parallel.head_rows(dev, 2)["b"].committed and parallel.take_rows(dev, [1])["c"].committed
+    # one compiled program for the whole tree, not one per array
+    from jax import monitoring
+
+    names = []
+
+    def listen(event, d, fun_name="?", **_):
+        if event.endswith("backend_compile_duration"):
+            names.append(fun_name)
+
+    arrays = {"x": np.zeros((5, 7), np.float32), "y": np.zeros((5, 9), np.float32), "z": np.zeros((5, 11), np.int32)}
+    monitoring.register_event_duration_secs_listener(listen)
+    try:
+        parallel.take_rows(arrays, [4, 1])
+    finally:
+        monitoring.unregister_event_duration_listener(listen)
+    assert len(names) == 1, names
+
+
 def test_the_suite_runs_with_unbounded_tracing_caches():
     """tests/conftest.py lifts JAX's tracing-cache bound before jax is imported (a full cache made one physics
     program lower to other code, and compile again, in workers that had run other modules); a JAX release that

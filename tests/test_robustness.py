@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from arj import sim
+from arj import parallel, sim
 from arj.config import ConfigError, load_config
 from arj.geometry import Intrinsics, invert, matmul, se3_log
 from arj.sim import calibration as cal
@@ -161,7 +161,7 @@ def test_live_fusion_and_levelling_reach_the_demo_and_the_live_maps(mug):
     np.testing.assert_array_equal(demo.h_demo, np.asarray(direct.height))
     data = sim.live_data(scene, jnp.asarray([[0.02, -0.01, 0.3]], jnp.float32))
     hm, used, _ = explore_scan(scene, data, demo, cfg=rob, sensing=robot)
-    live_frames = scan(scene, jax.tree_util.tree_map(lambda x: x[0], data))
+    live_frames = scan(scene, parallel.take_rows(data, 0))
     d, _, T = believed_levelled(live_frames, 0, int(used[0]))
     want = fuse_heightmap_robust(d, intr, T, demo.spec, gripper_box=box, max_depth=SCAN_MAX_DEPTH)
     np.testing.assert_allclose(np.asarray(hm.height[0]), np.asarray(want.height), atol=1e-6)

@@ -14,6 +14,7 @@ import scipy.linalg
 from scipy.spatial.transform import Rotation
 
 import arj.sim as sim
+from arj import parallel
 
 STEP = jax.jit(sim.step, static_argnums=0)
 STEP_TO_POSE = jax.jit(sim.step_to_pose, static_argnums=0)
@@ -186,7 +187,7 @@ def test_batched_step_matches_single_scene_steps(mug):
     for _ in range(3):
         out = sim.batched_step(mug, out, acts)
     for k in range(2):
-        d = jax.tree_util.tree_map(lambda x: x[k], data)
+        d = parallel.take_rows(data, k)
         for _ in range(3):
             d = STEP(mug, d, acts[k])
         np.testing.assert_allclose(np.asarray(out.qpos[k]), np.asarray(d.qpos), atol=2e-5)

@@ -1,12 +1,12 @@
 """arj.sim.scan: scripted scan -> fused heightmap against the ground-truth orthographic render."""
 import math
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import arj.sim as sim
+from arj import parallel
 from arj.geometry import HeightmapSpec, cell_centers, object_area, object_mask
 
 
@@ -85,7 +85,7 @@ def test_fused_mug_scan_matches_ortho_render(mug):
 def test_live_scene_scan_moves_with_the_object(mug):
     pose = jnp.array([0.1, -0.08, math.radians(30.0)])
     live = sim.live_data(mug, pose[None])
-    d = jax.tree_util.tree_map(lambda x: x[0], live)
+    d = parallel.take_rows(live, 0)
     spec = sim.heightmap_spec(mug, pixel_size=0.002)
     h_live = np.asarray(sim.fuse_scan(mug, sim.scan(mug, d), spec).height)
     h_demo = np.asarray(sim.fuse_scan(mug, sim.scan(mug), spec).height)

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from arj import sim
+from arj import parallel, sim
 from arj.config import ConfigError, load_config
 from arj.experiments import _video
 from arj.imitation.live import LiveConfig, replay_trajectory
@@ -148,7 +148,7 @@ def test_replay_trajectory_ends_where_the_live_replay_did(live):
     scene, demo, r = live["scene"], live["demo"], live["r"]
     data = sim.live_data(scene, POSES)
     T_start = np.asarray(r.T) @ np.asarray(demo.X_demo_start, np.float32)
-    T_start[1] = np.asarray(sim.ee_pose(scene, jax.tree_util.tree_map(lambda a: a[1], data)))   # refused: stays
+    T_start[1] = np.asarray(sim.ee_pose(scene, parallel.take_rows(data, 1)))   # refused: stays
     final, traj = replay_trajectory(scene, data, T_start, demo.actions, LIVE)
     S = LIVE.move_steps + demo.actions.shape[0]
     assert traj.qpos.shape == (2, S + 1, scene.mj_model.nq) and traj.mocap_pos.shape[:2] == (2, S + 1)

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from arj import optim, sim
+from arj import optim, parallel, sim
 from arj.config import field
 from arj.geometry import matmul, planar_offset, planar_pose
 from arj.imitation.live import LiveConfig, check_outcome
@@ -214,9 +214,9 @@ def train_regressors(key, x, y, counts, cfg: TrainConfig = TrainConfig(), net: N
             train_s += ts
             k = max(1, int(s_val) // 10)
             for j, m in enumerate(idx):
-                regs[m] = jax.tree_util.tree_map(lambda a: a[j], reg)
+                regs[m] = parallel.take_rows(reg, j)
                 first[m], last[m] = np.mean(L[j, :k]), np.mean(L[j, -k:])
-    reg = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *regs)
+    reg = parallel.stack_trees(regs)
     return reg, {"loss_first": first, "loss_last": last, "steps": steps, "compile_s": compile_s,
                  "train_s": train_s}
 
@@ -228,7 +228,7 @@ def _train_group(keys, x, y, counts, offsets, total, cfg: TrainConfig, net: NetS
     if mode == "map" and len(counts) > 1:
         parts = [_train_group(keys[i:i + 1], x, y, counts[i:i + 1], offsets[i:i + 1], total, cfg, net, bar)
                  for i in range(len(counts))]
-        reg = jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *[p[0] for p in parts])
+        reg = parallel.concat_trees([p[0] for p in parts])
         return (reg, np.concatenate([p[1] for p in parts]), sum(p[2] for p in parts), sum(p[3] for p in parts))
     netl = make_net(net, y.shape[-1])
     opt, step = _make_step(netl, int(cfg.batch_size), total, float(cfg.lr), float(cfg.weight_decay))
@@ -248,7 +248,7 @@ def _train_group(keys, x, y, counts, offsets, total, cfg: TrainConfig, net: NetS
 
 def member(reg: Regressor, m: int) -> Regressor:
     """Member ``m`` of a stacked ``Regressor``."""
-    return jax.tree_util.tree_map(lambda a: a[m], reg)
+    return parallel.take_rows(reg, m)
 
 
 def predict(reg: Regressor, obs, net: NetSettings = NetSettings()):

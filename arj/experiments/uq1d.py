@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from arj import config as cfglib
-from arj import nn, uq
+from arj import nn, parallel, uq
 from arj.progress import status
 from arj.experiments._main import prepare_out_dir
 from arj.config import field
@@ -358,8 +358,7 @@ def run(config: Uq1dConfig | None = None, out_dir=None, progress: bool = True) -
         results["aggregate"].setdefault(name, {})[str(size)] = aggregate(runs)
         results["timing"]["train_s"].setdefault(name, {})[str(size)] = train_s
         results["timing"]["compile_s"].setdefault(name, {})[str(size)] = compile_s
-        p0 = jax.tree_util.tree_map(lambda a: a[:1], params)
-        h0 = jax.tree_util.tree_map(lambda a: a[:1], hypers)
+        p0, h0 = parallel.head_rows((params, hypers), 1)
         pred = jax.device_get(predict_batch(config, name, p0, h0, keys[:1], jnp.asarray(x)))
         mean, std = np.asarray(pred.mean[0, :, 0]), np.sqrt(np.asarray(pred.var[0, :, 0]))
         curves[(name, size)] = (mean, std)

@@ -660,6 +660,15 @@ class OracleResult(NamedTuple):
     steps: jax.Array
 
 
+@jax.jit
+def _pick_runs(runs, pick):
+    """Per scene k the walk ``pick[k]`` of ``runs`` (a list of D ``ExploreResult`` of K scenes): one program for
+    every array of the results (leaves without a scene axis come from the first walk)."""
+    K = pick.shape[0]
+    stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *runs)
+    return jax.tree_util.tree_map(lambda a: a[pick, jnp.arange(K)] if a.ndim >= 2 else a[0], stacked)
+
+
 def straight_line_oracle(scene, data, spec: HeightmapSpec, v_demo, cfg: ExploreConfig = ExploreConfig(),
                          n_directions: int = 16, threshold: float | None = None, *, area_tolerance: float = 0.05,
                          stop_at_target: bool = True) -> OracleResult:
@@ -696,10 +705,7 @@ def straight_line_oracle(scene, data, spec: HeightmapSpec, v_demo, cfg: ExploreC
     v_end = np.stack([np.asarray(r.v_trace)[:, -1] for r in runs])        # [D, K]
     reached = (first < np.iinfo(np.int32).max).any(0)
     best = np.where(reached, first.argmin(0), v_end.argmax(0))            # [K]
-    pick = jnp.asarray(best)
-    stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *runs)
-    chosen = jax.tree_util.tree_map(
-        lambda a: a[pick, jnp.arange(K)] if a.ndim >= 2 else a[0], stacked)
+    chosen = _pick_runs(runs, np.asarray(best, np.int32))
     steps = np.where(reached, first[best, np.arange(K)], -1).astype(np.int32)
     heading = (2.0 * math.pi * best / int(n_directions)).astype(np.float32)
     return OracleResult(chosen, jnp.asarray(heading), jnp.asarray(steps))

@@ -270,7 +270,7 @@ def replay(scene, data, T_start, actions, cfg: LiveConfig = LiveConfig()):
                                        jnp.int32(n_act), jnp.int32(cfg.move_steps), jnp.float32(cfg.v_max),
                                        jnp.float32(cfg.w_max)))
     final = _replay_batch(scene, sim.model_for(scene, data), *args)
-    return final if k_pad == k else jax.tree_util.tree_map(lambda a: a[:k], final)
+    return final if k_pad == k else parallel.head_rows(final, k)
 
 
 class ReplayTrajectory(NamedTuple):
@@ -372,8 +372,7 @@ def record_demo(scene, task: str, cfg: LiveConfig = LiveConfig(), expert: Expert
     d0 = scene.data0
     if distractor_poses is not None:
         dp = sim.check_distractor_poses(scene, jnp.asarray(distractor_poses, jnp.float32)[None], 1)
-        d0 = jax.tree_util.tree_map(lambda x: x[0], sim.live_data(
-            scene, jnp.asarray(scene.info.demo_pose, jnp.float32)[None], dp))
+        d0 = parallel.take_rows(sim.live_data(scene, jnp.asarray(scene.info.demo_pose, jnp.float32)[None], dp), 0)
     frames = scripted_scan(scene, d0, T_world_ee=scan_poses)
     depth, T_cam, intr = frames.depth, frames.T_world_cam, scene.info.intrinsics
     if sensing is not None and not sensing.exact:
@@ -387,7 +386,7 @@ def record_demo(scene, task: str, cfg: LiveConfig = LiveConfig(), expert: Expert
     actions = expert_actions(task, scene.info.object, scene.info.gripper.tip_offset, T_obj, X_start, dt, expert)
     demo = make_demo(_task_of(scene, task), np.asarray(depth), np.asarray(T_cam), intr, spec, X_start, actions, dt,
                      gripper_box=box, fusion=cfg.robust_fusion)
-    check = _check_outcome(scene, task, jax.tree_util.tree_map(lambda x: x[None], d0), X_start[None], actions, cfg)
+    check = _check_outcome(scene, task, parallel.add_batch_axis(d0), X_start[None], actions, cfg)
     out = DemoCheck(bool(check[0][0]), float(check[1][0]), float(check[2][0]))
     if not out.success:
         raise ValueError(f"the scripted {task!r} expert fails in its own demo scene "
@@ -718,8 +717,7 @@ def align_and_repeat(scene, demo: Demo, poses, task: str, cfg: LiveConfig = Live
     T_start = jnp.where(refused[:, None, None], jax.vmap(lambda d: sim.ee_pose(scene, d))(data), T_start)
     ok, pos, yaw, final = _check_outcome(scene, task, data, T_start, demo.actions, cfg, with_final=True)
     refused = np.asarray(refused)
-    final = jax.tree_util.tree_map(   # a refused scene did not act: it keeps the state it was given
-        lambda a, b: jnp.where(jnp.asarray(refused).reshape((-1,) + (1,) * (a.ndim - 1)), a, b), data, final)
+    final = parallel.where_rows(refused, final, data)   # a refused scene did not act: it keeps the state it was given
 
     def cut(a):  # host copy of the K real scenes (drops the padding of a multi-device layout)
         return np.asarray(a)[:K]
@@ -730,4 +728,4 @@ def align_and_repeat(scene, demo: Demo, poses, task: str, cfg: LiveConfig = Live
                       score=cut(al.score), dyaw_deg=cut(al.dyaw_deg), T=cut(al.T), scores=cut(al.scores),
                       angles_deg=np.asarray(al.angles_deg[0]), h_live=cut(hm.height),
                       align_ms_per_scene=float(align_ms), looked_again=cut(again), peak_ratio=cut(al.peak_ratio),
-                      search=search, final=jax.tree_util.tree_map(lambda a: a[:K], final))
+                      search=search, final=parallel.head_rows(final, K))

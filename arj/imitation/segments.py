@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from arj import sim
+from arj import parallel, sim
 from arj.geometry import DEFAULT_OBJECT_THRESHOLD, fuse_heightmap, matmul
 from arj.imitation.demo import Demo, make_segment_demo, segment_demo
 from arj.imitation.experts import ExpertConfig, multi_expert_actions, multi_expert_plan
@@ -114,9 +114,8 @@ def record_multi_demo(ms, cfg: LiveConfig = LiveConfig(), expert: ExpertConfig =
     plan = multi_expert_plan(ms.task.name, infos, T_obj, v0.info.gripper.tip_offset, X0, expert)
     dt = v0.info.gripper.config.control_dt
     actions, begins, steps = multi_expert_actions(plan, dt, expert)
-    final, traj = replay_trajectory(v0, jax.tree_util.tree_map(lambda a: a[None], d0),
-                                    jnp.asarray(X0, jnp.float32)[None], actions, cfg)
-    last = jax.tree_util.tree_map(lambda a: a[0], final)
+    final, traj = replay_trajectory(v0, parallel.add_batch_axis(d0), jnp.asarray(X0, jnp.float32)[None], actions, cfg)
+    last = parallel.take_rows(final, 0)
     ok = bool(np.asarray(_multi.task_success(ms, last)))
     if not ok:
         at = np.round(np.asarray(_multi.object_poses(ms, last)), 4).tolist()
@@ -152,12 +151,6 @@ def _pad_rows(actions: np.ndarray, n: int) -> np.ndarray:
     pad = np.zeros((n - a.shape[0], 7), np.float32)
     pad[:, 6] = a[-1, 6]
     return np.concatenate([a, pad])
-
-
-def _select(pick, a, b):
-    """``b`` where ``pick`` bool[K], else ``a`` (batched pytrees)."""
-    p = jnp.asarray(pick)
-    return jax.tree_util.tree_map(lambda x, y: jnp.where(p.reshape((-1,) + (1,) * (x.ndim - 1)), y, x), a, b)
 
 
 def align_and_repeat_steps(ms, demo: Demo, poses, cfg: LiveConfig = LiveConfig(), T_world_ee=None,
@@ -201,7 +194,7 @@ def align_and_repeat_steps(ms, demo: Demo, poses, cfg: LiveConfig = LiveConfig()
         steps.append(r)
         new = r.refused & ~refused
         refused_at[new] = k
-        data = _select(~refused, data, r.final)   # an earlier refusal: the scene stopped there
+        data = parallel.where_rows(~refused, data, r.final)   # an earlier refusal: the scene stopped there
         refused = refused | r.refused
         ee = np.asarray(jax.vmap(lambda d: sim.ee_pose(view, d))(data))[:, :2, 3]
         end_xy = ee.mean(0)

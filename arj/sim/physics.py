@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from arj.parallel import spans_devices
+from arj.parallel import spans_devices, take_rows
 from arj.sim import gripper as _gr
 from arj.sim.scene import on_model_device
 
@@ -99,7 +99,7 @@ def pad_scenes(tree, n: int):
     if k == n:
         return tree
     idx = np.minimum(np.arange(n), k - 1)
-    return jax.tree_util.tree_map(lambda a: jnp.asarray(a)[idx], tree)
+    return take_rows(tree, idx)
 
 
 @partial(jax.jit, static_argnums=0)
