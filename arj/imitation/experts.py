@@ -68,6 +68,18 @@ def _duration(T_a, T_b, cfg: ExpertConfig) -> float:
     return max(cfg.min_duration_s, 1.5 * dist / cfg.v_max, 1.5 * ang / cfg.w_max)
 
 
+_LOG_ROWS = 256   # se3_log runs on whole blocks of this many poses
+
+
+def _batched_log(T) -> np.ndarray:
+    """float64[n, 6] ``se3_log`` of the poses ``T`` float[n, 4, 4], computed on ``T`` padded with identities to a
+    multiple of ``_LOG_ROWS`` rows: the same values (each row is computed on its own), and segments of any length
+    share one set of eager JAX ops instead of compiling them for every new n."""
+    n = T.shape[0]
+    pad = np.broadcast_to(np.eye(4), (-n % _LOG_ROWS, 4, 4))
+    return np.asarray(se3_log(np.concatenate([T, pad])), np.float64)[:n]
+
+
 def segments_to_actions(T_start, segments, control_dt: float, cfg: ExpertConfig = ExpertConfig()) -> np.ndarray:
     """float32[T, 7] actions ``[v (m/s), w (rad/s), g]`` in the EE frame that drive the TCP from ``T_start``
     float[4, 4] through ``segments``, one row per control period ``control_dt`` (s)."""
@@ -95,7 +107,7 @@ def segments_to_actions(T_start, segments, control_dt: float, cfg: ExpertConfig 
             poses.append(P)
         poses = np.stack(poses)
         inc = np.linalg.inv(poses[:-1]) @ poses[1:]
-        xi = np.asarray(se3_log(inc), np.float64) / control_dt
+        xi = _batched_log(inc) / control_dt
         rows.append(np.concatenate([xi, np.full((n, 1), seg.g)], axis=1))
         T = poses[-1]
     return np.concatenate(rows, 0).astype(np.float32) if rows else np.zeros((0, 7), np.float32)
