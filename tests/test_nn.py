@@ -20,6 +20,23 @@ def test_hashrng_deterministic_and_key_forms():
         hashrng.key(1.5)
 
 
+def test_hashrng_outside_traces_gives_the_traced_values():
+    """Outside jit / vmap, bits and split hash in NumPy: the same uint32 values as inside jit, for every key
+    form and shape (and so uniform / normal / permutation draw the same numbers)."""
+    for k in (hashrng.key(3), hashrng.key(2 ** 40 + 7), jax.random.PRNGKey(5), jax.random.key(1)):
+        for shape in ((), (1,), (7,), (3, 5), (2, 3, 4)):
+            eager, traced = hashrng.bits(k, shape), jax.jit(lambda kk: hashrng.bits(kk, shape))(k)
+            assert eager.dtype == traced.dtype == jnp.uint32 and eager.shape == traced.shape == shape
+            np.testing.assert_array_equal(np.asarray(eager), np.asarray(traced))
+        for num in (1, 2, 5):
+            np.testing.assert_array_equal(np.asarray(hashrng.split(k, num)),
+                                          np.asarray(jax.jit(lambda kk: hashrng.split(kk, num))(k)))
+    np.testing.assert_array_equal(np.asarray(jax.vmap(lambda kk: hashrng.bits(kk, (4,)))(hashrng.split(hashrng.key(0), 3))),
+                                  np.stack([np.asarray(hashrng.bits(kk, (4,))) for kk in hashrng.split(hashrng.key(0), 3)]))
+    dev = jax.device_put(hashrng.key(3), jax.devices()[0])
+    assert hashrng.bits(dev, (2,)).committed and not hashrng.bits(hashrng.key(3), (2,)).committed
+
+
 def test_hashrng_statistics():
     u = np.asarray(hashrng.uniform(hashrng.key(0), (200_000,)))
     assert u.min() > 0 and u.max() < 1

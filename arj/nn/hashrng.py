@@ -17,6 +17,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax._src import core as _jax_core  # trace_state_clean: whether bits runs outside every trace
 
 __all__ = ["as_key", "split", "fold_in", "bits", "uniform", "normal", "bernoulli", "permutation", "key"]
 
@@ -64,13 +65,34 @@ def as_key(k) -> jax.Array:
     return jnp.stack([acc0, acc1])
 
 
+def _outside_traces(k) -> bool:
+    """Whether ``k`` is a concrete array and no trace (``jit`` / ``vmap`` / ``grad``) is running."""
+    if isinstance(k, jax.core.Tracer):
+        return False
+    clean = getattr(_jax_core, "trace_state_clean", None)
+    return clean is not None and bool(clean())
+
+
+def _hashed(k, fn):
+    """``fn(k0, k1, xp)`` of the canonical key ``k``'s two words: outside ``jit`` / ``vmap`` in NumPy (``xp`` =
+    numpy, the words uint32[1]; the same values, as uint32 arithmetic wraps alike, and no eager op to compile for
+    each new shape), else in JAX. Returns a JAX array (on ``k``'s device when ``k`` is committed)."""
+    if not _outside_traces(k):
+        return fn(k[0], k[1], jnp)
+    kw = np.asarray(k, np.uint32).reshape(2, 1)
+    out = fn(kw[0], kw[1], np)
+    return jax.device_put(out, k.sharding) if k.committed else jnp.asarray(out)
+
+
 def split(k, num: int = 2) -> jax.Array:
     """``num`` new independent keys, ``uint32[num, 2]``."""
-    k = as_key(k)
-    j = jnp.arange(num, dtype=jnp.uint32)
-    a = _mix(_mix(k[0] + _GOLD * (2 * j + 1)) ^ k[1])
-    b = _mix(_mix(k[1] + _C2 * (2 * j + 2)) ^ _mix(k[0]))
-    return jnp.stack([a, b], axis=-1)
+    def keys(k0, k1, xp):
+        j = xp.arange(num, dtype=xp.uint32)
+        a = _mix(_mix(k0 + _GOLD * (2 * j + 1)) ^ k1)
+        b = _mix(_mix(k1 + _C2 * (2 * j + 2)) ^ _mix(k0))
+        return xp.stack([a, b], axis=-1)
+
+    return _hashed(as_key(k), keys)
 
 
 def fold_in(k, data) -> jax.Array:
@@ -84,13 +106,16 @@ def fold_in(k, data) -> jax.Array:
 
 def bits(k, shape) -> jax.Array:
     """Random ``uint32`` array of ``shape``. For a fixed key the map counter -> bits is a bijection, so the
-    values of one call are all distinct (used by ``permutation``)."""
-    k = as_key(k)
+    values of one call are all distinct (used by ``permutation``). Outside ``jit`` / ``vmap`` the integer rounds
+    run in NumPy (``_hashed``)."""
     shape = tuple(int(s) for s in shape)
     n = int(np.prod(shape)) if shape else 1
-    c = jnp.arange(n, dtype=jnp.uint32)
-    s0, s1 = _mix(k[0] ^ np.uint32(0x5BD1E995)), _mix(k[1] + _GOLD)
-    return _mix(_mix(c ^ s0) + s1).reshape(shape)
+
+    def hashed(k0, k1, xp):
+        c = xp.arange(n, dtype=xp.uint32)
+        return _mix(_mix(c ^ _mix(k0 ^ np.uint32(0x5BD1E995))) + _mix(k1 + _GOLD)).reshape(shape)
+
+    return _hashed(as_key(k), hashed)
 
 
 def uniform(k, shape=(), dtype=jnp.float32, minval=0.0, maxval=1.0) -> jax.Array:
