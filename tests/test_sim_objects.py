@@ -179,6 +179,8 @@ def test_live_data_poses_objects_in_one_model():
 def test_kinematic_pose_setter_and_camera(scenes):
     sc = scenes["kettle"]
     rng = np.random.default_rng(0)
+    # jitted as the library runs it (one program, not ~200 eager ops of mjx.kinematics compiled one by one)
+    set_pose = jax.jit(sim.set_gripper_pose, static_argnums=0)
     for _ in range(5):
         x, y, z = rng.uniform(-0.2, 0.2), rng.uniform(-0.2, 0.2), rng.uniform(0.1, 0.6)
         roll, pitch, yaw = rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), rng.uniform(-3, 3)
@@ -186,7 +188,7 @@ def test_kinematic_pose_setter_and_camera(scenes):
         R = scipy.spatial.transform.Rotation.from_euler("xyz", [roll, pitch, yaw]).as_matrix()
         T[:3, :3] = R @ np.diag([1.0, -1.0, -1.0])
         T[:3, 3] = (x, y, z)
-        d = sim.set_gripper_pose(sc, sc.data0, jnp.asarray(T), 0.3)
+        d = set_pose(sc, sc.data0, jnp.asarray(T), 0.3)
         E = np.asarray(sim.ee_pose(sc, d))
         np.testing.assert_allclose(E, T, atol=2e-5)
         C = np.asarray(sim.camera_pose(sc, d))
