@@ -30,6 +30,36 @@ from arj.jaxcache import enable_compilation_cache  # noqa: E402
 enable_compilation_cache()
 
 
+def _one_build_per_scene() -> None:
+    """``arj.sim.make_scene`` (also as ``arj.sim.scene.make_scene``, which ``arj.sim.multi`` calls) returns the
+    same ``Scene`` for the same arguments in a test process. A ``Scene`` is hashed by identity (a static argument
+    of ``jax.jit``), so every test, fixture or study that built the mug scene again traced and lowered every
+    program of it again (the replay alone ~5 s), even where the persistent cache then served the compilation.
+    A scene is immutable and its build a pure function of the arguments; scenes of mesh files (a test may write
+    another file under the same name) and unhashable arguments are built every time."""
+    import functools
+
+    from arj import sim
+    from arj.sim import scene as _scene
+    from arj.sim.mesh_objects import is_mesh_name
+
+    build = _scene.make_scene
+    built = functools.lru_cache(maxsize=None)(build)
+
+    @functools.wraps(build)
+    def make_scene(object_name, *args, **kwargs):
+        try:
+            hash((object_name, args, tuple(kwargs.items())))
+        except TypeError:
+            return build(object_name, *args, **kwargs)
+        return build(object_name, *args, **kwargs) if is_mesh_name(object_name) else built(object_name, *args, **kwargs)
+
+    sim.make_scene = _scene.make_scene = make_scene
+
+
+_one_build_per_scene()
+
+
 def _log_path() -> str:
     """``ARJ_COMPILE_LOG``'s file for this process: ``<file>.<xdist worker>`` (``.main`` without xdist)."""
     return f"{os.environ['ARJ_COMPILE_LOG']}.{os.environ.get('PYTEST_XDIST_WORKER', 'main')}"
