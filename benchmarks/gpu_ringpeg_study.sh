@@ -38,7 +38,7 @@ while kill -0 $pid 2>/dev/null; do
   sleep 2
   n=$(count)
   if [ "$n" -gt "$seen" ]; then
-    [ "$seen" -ge 0 ] && per_seed=$((SECONDS - last_t))
+    per_seed=$((SECONDS - last_t))
     echo "   $(date -u +%T) seed files: $n (last took ${per_seed} s, ${SECONDS} s into the call)"
     seen=$n; last_t=$SECONDS
     if [ "$n" -lt "$SEEDS" ] && [ $((SECONDS - START + per_seed + MARGIN)) -gt "$DEADLINE" ]; then

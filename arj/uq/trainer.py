@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from arj import optim
+from arj import optim, parallel
 from arj.nn import hashrng
 from arj.uq import losses as L
 from arj.uq.method import Method, split_output, stack_heads
@@ -102,8 +102,9 @@ def make_hyper(lr=1e-2, weight_decay=0.0, dropout_rate=0.0, beta=0.5, input_repe
 
 
 def stack_hypers(hypers) -> Hyper:
-    """Stack a list of scalar ``Hyper`` into one with a leading batch axis (for ``vmap``)."""
-    return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *hypers)
+    """Stack a list of scalar ``Hyper`` into one with a leading batch axis (for ``vmap``; one compiled program,
+    ``arj.parallel.stack_trees``)."""
+    return parallel.stack_trees(hypers)
 
 
 class Data(NamedTuple):
