@@ -149,15 +149,35 @@ def _program(name: str):
     return jax.jit(fn, static_argnums=static)
 
 
+def _rows(tree, what: str) -> int:
+    """The leading-axis length K shared by every array of ``tree``; ``ValueError`` naming ``what`` otherwise."""
+    import jax
+
+    shapes = [np.shape(a) for a in jax.tree_util.tree_leaves(tree)]
+    if not shapes or any(len(sh) == 0 for sh in shapes) or len({sh[0] for sh in shapes}) != 1:
+        raise ValueError(f"{what}: expected a pytree of arrays sharing one leading (batch) axis, got leading "
+                         f"shapes {sorted({sh[:1] for sh in shapes})}")
+    return int(shapes[0][0])
+
+
 def take_rows(tree, idx):
-    """Every array of ``tree`` (a pytree of arrays with a leading batch axis) indexed ``a[idx]`` along that
-    axis: ``idx`` an int (the axis is dropped) or int[n] (rows in that order, repeats allowed). One compiled
-    program per pytree structure and shapes."""
-    return _program("take")(tree, np.asarray(idx, np.int32))
+    """Every array of ``tree`` (a pytree of arrays with a leading batch axis of length K) indexed ``a[idx]``
+    along that axis: ``idx`` an int (the axis is dropped) or int[n] (rows in that order, repeats allowed), each
+    in [-K, K) (``ValueError`` otherwise: JAX would clamp it silently). One compiled program per pytree structure
+    and shapes."""
+    n = _rows(tree, "take_rows tree")
+    rows = np.asarray(idx)
+    if rows.ndim > 1 or not np.issubdtype(rows.dtype, np.integer) or np.any((rows < -n) | (rows >= n)):
+        raise ValueError(f"take_rows idx={idx!r}: expected an integer or 1-D integers in [-{n}, {n})")
+    return _program("take")(tree, rows.astype(np.int32))
 
 
 def head_rows(tree, k: int):
-    """Every array of ``tree`` cut to its first ``k`` rows (``a[:k]``). One compiled program per pytree and k."""
+    """Every array of ``tree`` cut to its first ``k`` rows (``a[:k]``), ``k`` an integer in [0, K]. One compiled
+    program per pytree and k."""
+    n = _rows(tree, "head_rows tree")
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 0 <= k <= n:
+        raise ValueError(f"head_rows k={k!r}: expected an integer in [0, {n}]")
     return _program("head")(tree, int(k))
 
 
@@ -168,8 +188,13 @@ def add_batch_axis(tree):
 
 def where_rows(pick, a, b):
     """Pytree ``b`` in the rows where ``pick`` bool[K] holds, else ``a`` (pytrees of one structure and shapes with
-    leading axis K). One compiled program per pytree."""
-    return _program("where")(pick if hasattr(pick, "reshape") else np.asarray(pick, bool), a, b)
+    leading axis K; ``ValueError`` for a ``pick`` of another shape or dtype). One compiled program per pytree."""
+    n = _rows(a, "where_rows a")
+    if not hasattr(pick, "reshape"):
+        pick = np.asarray(pick)
+    if tuple(pick.shape) != (n,) or pick.dtype != bool:
+        raise ValueError(f"where_rows pick: shape {tuple(pick.shape)} dtype {pick.dtype}, expected bool[{n}]")
+    return _program("where")(pick, a, b)
 
 
 def stack_trees(trees):

@@ -115,6 +115,26 @@ def test_row_helpers_equal_the_eager_tree_maps_and_compile_once_per_tree():
     assert len(names) == 1, names
 
 
+def test_row_helpers_refuse_out_of_range_rows_and_bad_picks():
+    """JAX clamps an out-of-range index silently: the row helpers refuse it, and a bad ``pick`` or a tree without
+    one shared leading axis, with one error naming the argument."""
+    tree = {"a": np.zeros((4, 3), np.float32), "b": np.zeros(4, np.int32)}
+    for bad in (4, -5, [0, 4], [[0]], 1.5, [0.0]):
+        with pytest.raises(ValueError, match=r"take_rows idx=.*\[-4, 4\)"):
+            parallel.take_rows(tree, bad)
+    for bad in (5, -1, 2.0, True):
+        with pytest.raises(ValueError, match=r"head_rows k=.*\[0, 4\]"):
+            parallel.head_rows(tree, bad)
+    for bad in (np.ones(3, bool), np.ones(4, np.int32), [1, 0, 1, 0]):
+        with pytest.raises(ValueError, match=r"where_rows pick.*bool\[4\]"):
+            parallel.where_rows(bad, tree, tree)
+    with pytest.raises(ValueError, match="one leading"):
+        parallel.take_rows({"a": np.zeros((4, 3)), "b": np.zeros(5)}, 0)
+    with pytest.raises(ValueError, match="one leading"):
+        parallel.head_rows({"a": np.float32(1.0)}, 0)
+    assert parallel.head_rows(tree, 0)["a"].shape == (0, 3) and parallel.take_rows(tree, np.int64(-4))["b"].shape == ()
+
+
 def test_the_suite_runs_with_unbounded_tracing_caches():
     """tests/conftest.py lifts JAX's tracing-cache bound before jax is imported (a full cache made one physics
     program lower to other code, and compile again, in workers that had run other modules); a JAX release that
